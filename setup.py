@@ -1,0 +1,13 @@
+"""Build the compiled model kernels; everything else is declared in pyproject.toml."""
+
+from setuptools import Extension, setup
+
+setup(
+    ext_modules=[
+        Extension(
+            "srtk_cli._puma560",
+            sources=["srtk_cli/_puma560.c"],
+            extra_compile_args=["-O2", "-std=c11"],
+        )
+    ]
+)
