@@ -1,0 +1,884 @@
+/*
+ * Compiled kernels of the PUMA 560 model (srtk_cli.puma560).
+ *
+ * Plain CPython C API and the buffer protocol; no numpy headers. The parameter table is not
+ * repeated here: srtk_cli/puma560.py passes it once at import through setup(). Every kernel
+ * takes C-contiguous float64 buffers holding one state or a batch of N states (the batch size
+ * follows from the first argument's length), loops over the states in C, and writes into a
+ * preallocated output buffer. Inputs must be finite and outputs come out finite, or the call
+ * raises ValueError naming the argument; the Python wrappers check shapes and dtypes.
+ *
+ * Conventions: standard DH (link i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)), 3x3 matrices
+ * row-major, frame 0 = base, frame i = DH frame i; joint i+1 turns about z of frame i.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <float.h>
+#include <math.h>
+#include <string.h>
+
+#define NJ 6
+#define PI 3.14159265358979323846
+
+/* The model's parameters, copied in by setup(). */
+typedef struct {
+    double d[NJ], a[NJ], ca[NJ], sa[NJ];
+    double mass[NJ], cog[NJ][3], icog[NJ][3], armature[NJ];
+    double viscous[NJ], coulomb_pos[NJ], coulomb_neg[NJ];  /* joint side: B G^2, Tc |G| */
+    double qlo[NJ], qhi[NJ];
+    double gravity;
+    int ready;
+} Params;
+
+static Params P;
+
+/* Poses of the frames 0..NJ in the base frame. */
+typedef struct {
+    double R[NJ + 1][9];
+    double o[NJ + 1][3];
+} Frames;
+
+/* ---------------------------------------------------------------- small vector algebra */
+
+static inline double dot3(const double *u, const double *v)
+{
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2];
+}
+
+static inline void cross3(const double *u, const double *v, double *w)
+{
+    double x = u[1] * v[2] - u[2] * v[1];
+    double y = u[2] * v[0] - u[0] * v[2];
+    double z = u[0] * v[1] - u[1] * v[0];
+    w[0] = x;
+    w[1] = y;
+    w[2] = z;
+}
+
+/* w = R v */
+static inline void rot(const double *R, const double *v, double *w)
+{
+    double x = R[0] * v[0] + R[1] * v[1] + R[2] * v[2];
+    double y = R[3] * v[0] + R[4] * v[1] + R[5] * v[2];
+    double z = R[6] * v[0] + R[7] * v[1] + R[8] * v[2];
+    w[0] = x;
+    w[1] = y;
+    w[2] = z;
+}
+
+/* w = R^T v */
+static inline void rot_t(const double *R, const double *v, double *w)
+{
+    double x = R[0] * v[0] + R[3] * v[1] + R[6] * v[2];
+    double y = R[1] * v[0] + R[4] * v[1] + R[7] * v[2];
+    double z = R[2] * v[0] + R[5] * v[1] + R[8] * v[2];
+    w[0] = x;
+    w[1] = y;
+    w[2] = z;
+}
+
+/* z axis (third column) of R */
+static inline void zaxis(const double *R, double *z)
+{
+    z[0] = R[2];
+    z[1] = R[5];
+    z[2] = R[8];
+}
+
+/* wrap an angle to (-pi, pi] */
+static inline double wrap(double x)
+{
+    if (x > -PI && x <= PI)
+        return x;
+    double r = fmod(x + PI, 2.0 * PI);
+    if (r <= 0.0)
+        r += 2.0 * PI;
+    return r - PI;
+}
+
+/* ---------------------------------------------------------------- kinematics */
+
+/*
+ * Frames 0..n (n <= NJ) of the chain: T_i = T_{i-1} A_i(q_i), A_i = Rz(q) Tz(d) Tx(a) Rx(alpha).
+ * Row by row, with (r0, r1, r2) a row of R_{i-1}: u = ct r0 + st r1, v = ct r1 - st r0 give the
+ * row (u, ca v + sa r2, ca r2 - sa v) of R_i, and o_i = o_{i-1} + a u + d r2 (column-wise).
+ */
+static void chain(const double *restrict q, int n, Frames *restrict F)
+{
+    static const double eye[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+    memcpy(F->R[0], eye, sizeof eye);
+    F->o[0][0] = F->o[0][1] = F->o[0][2] = 0.0;
+    for (int i = 0; i < n; i++) {
+        const double ct = cos(q[i]), st = sin(q[i]), ca = P.ca[i], sa = P.sa[i];
+        const double *Rp = F->R[i];
+        double *Rn = F->R[i + 1];
+        for (int r = 0; r < 3; r++) {
+            const double r0 = Rp[3 * r], r1 = Rp[3 * r + 1], r2 = Rp[3 * r + 2];
+            const double u = ct * r0 + st * r1, v = ct * r1 - st * r0;
+            Rn[3 * r] = u;
+            Rn[3 * r + 1] = ca * v + sa * r2;
+            Rn[3 * r + 2] = ca * r2 - sa * v;
+            F->o[i + 1][r] = F->o[i][r] + P.a[i] * u + P.d[i] * r2;
+        }
+    }
+}
+
+/* Flange pose (4x4, row-major). */
+static const char *k_fkine(const double *const *in, double *T)
+{
+    Frames F;
+    chain(in[0], NJ, &F);
+    for (int r = 0; r < 3; r++) {
+        for (int c = 0; c < 3; c++)
+            T[4 * r + c] = F.R[NJ][3 * r + c];
+        T[4 * r + 3] = F.o[NJ][r];
+    }
+    T[12] = T[13] = T[14] = 0.0;
+    T[15] = 1.0;
+    return NULL;
+}
+
+/* Geometric Jacobian (6x6, row-major) of the flange in the base frame. */
+static const char *k_jacobian(const double *const *in, double *J)
+{
+    Frames F;
+    chain(in[0], NJ, &F);
+    for (int j = 0; j < NJ; j++) {
+        double z[3], p[3], v[3];
+        zaxis(F.R[j], z);
+        for (int k = 0; k < 3; k++)
+            p[k] = F.o[NJ][k] - F.o[j][k];
+        cross3(z, p, v);  /* J_v = z_{j} x (o_n - o_{j}) */
+        for (int k = 0; k < 3; k++) {
+            J[6 * k + j] = v[k];
+            J[6 * (k + 3) + j] = z[k];
+        }
+    }
+    return NULL;
+}
+
+/* ---------------------------------------------------------------- dynamics */
+
+/* Recursive Newton-Euler: tau = M qdd + C qd + G (armature included, no friction). */
+static void newton_euler(const Frames *restrict F, const double *qd, const double *qdd,
+                         double *restrict tau)
+{
+    double w[3] = {0, 0, 0}, wd[3] = {0, 0, 0};
+    double acc[3] = {0, 0, P.gravity};  /* the base accelerates up: gravity on every link */
+    double force[NJ][3], moment[NJ][3], arm[NJ][3], reach[NJ][3];
+
+    for (int i = 0; i < NJ; i++) {
+        const double *R = F->R[i + 1];
+        double z[3], wz[3], t[3], u[3];
+        zaxis(F->R[i], z);
+        cross3(w, z, wz);
+        for (int k = 0; k < 3; k++) {
+            w[k] += qd[i] * z[k];
+            wd[k] += qdd[i] * z[k] + qd[i] * wz[k];
+            reach[i][k] = F->o[i + 1][k] - F->o[i][k];
+        }
+        /* acceleration of origin i, then of the COG of link i */
+        cross3(w, reach[i], t);
+        cross3(w, t, u);
+        cross3(wd, reach[i], t);
+        for (int k = 0; k < 3; k++)
+            acc[k] += t[k] + u[k];
+        double ac[3];
+        rot(R, P.cog[i], arm[i]);
+        cross3(w, arm[i], t);
+        cross3(w, t, u);
+        cross3(wd, arm[i], t);
+        for (int k = 0; k < 3; k++)
+            ac[k] = acc[k] + t[k] + u[k];
+        for (int k = 0; k < 3; k++)
+            force[i][k] = P.mass[i] * ac[k];
+        /* Euler's equation in link coordinates, where the inertia is diagonal */
+        double wl[3], wdl[3], Iw[3], nl[3];
+        rot_t(R, w, wl);
+        rot_t(R, wd, wdl);
+        for (int k = 0; k < 3; k++)
+            Iw[k] = P.icog[i][k] * wl[k];
+        cross3(wl, Iw, nl);
+        for (int k = 0; k < 3; k++)
+            nl[k] += P.icog[i][k] * wdl[k];
+        rot(R, nl, moment[i]);
+    }
+
+    double f[3] = {0, 0, 0}, n[3] = {0, 0, 0};
+    for (int i = NJ - 1; i >= 0; i--) {
+        double c[3], t[3], u[3], z[3];
+        /* n_i = N_i + n_{i+1} + (c_i - o_{i-1}) x F_i + (o_i - o_{i-1}) x f_{i+1} */
+        for (int k = 0; k < 3; k++)
+            c[k] = reach[i][k] + arm[i][k];
+        cross3(c, force[i], t);
+        cross3(reach[i], f, u);
+        for (int k = 0; k < 3; k++) {
+            n[k] += moment[i][k] + t[k] + u[k];
+            f[k] += force[i][k];
+        }
+        zaxis(F->R[i], z);
+        tau[i] = dot3(n, z) + P.armature[i] * qdd[i];
+    }
+}
+
+static const double ZERO6[NJ] = {0, 0, 0, 0, 0, 0};
+
+static const char *k_rne(const double *const *in, double *tau)
+{
+    Frames F;
+    chain(in[0], NJ, &F);
+    newton_euler(&F, in[1], in[2], tau);
+    return NULL;
+}
+
+/* COG of link i (0-based) in the base frame. */
+static void cog_point(const Frames *F, int i, double *c)
+{
+    rot(F->R[i + 1], P.cog[i], c);
+    for (int k = 0; k < 3; k++)
+        c[k] += F->o[i + 1][k];
+}
+
+/*
+ * Gravity torque (paper eq. 4), the Newton-Euler recursion at qd = qdd = 0 in closed form:
+ * tau_j = z_j . ((h_j - m_j o_j) x g ez), h_j and m_j the first moment and the mass of the
+ * links j..6 that joint j carries.
+ */
+static void gravity_torque(const Frames *restrict F, double *restrict tau)
+{
+    double h[3] = {0, 0, 0}, m = 0.0;
+    for (int j = NJ - 1; j >= 0; j--) {
+        double c[3], z[3];
+        cog_point(F, j, c);
+        for (int k = 0; k < 3; k++)
+            h[k] += P.mass[j] * c[k];
+        m += P.mass[j];
+        zaxis(F->R[j], z);
+        double ux = h[0] - m * F->o[j][0], uy = h[1] - m * F->o[j][1];
+        tau[j] = P.gravity * (z[0] * uy - z[1] * ux);
+    }
+}
+
+static const char *k_gravity(const double *const *in, double *tau)
+{
+    Frames F;
+    chain(in[0], NJ, &F);
+    gravity_torque(&F, tau);
+    return NULL;
+}
+
+/*
+ * Joint-space inertia by the composite-rigid-body algorithm in base coordinates, plus
+ * diag(armature). Link k about the base origin: mass m, first moment h = m c, rotational
+ * inertia I_o = R I R^T + m (|c|^2 1 - c c^T). Joint j's unit twist is S_j = (z_j, o_j x z_j);
+ * the composite of links j..6 answers it with momentum L = I_o z + h x v, p = m v + z x h
+ * (v = o_j x z_j), and M_ij = z_i . L + (o_i x z_i) . p for i <= j.
+ */
+static void inertia_matrix(const Frames *restrict F, double *restrict M)
+{
+    double m = 0.0, h[3] = {0, 0, 0}, Io[6] = {0, 0, 0, 0, 0, 0};  /* xx yy zz xy yz xz */
+    double z[NJ][3], v[NJ][3];
+    for (int j = 0; j < NJ; j++) {
+        zaxis(F->R[j], z[j]);
+        cross3(F->o[j], z[j], v[j]);
+    }
+    for (int j = NJ - 1; j >= 0; j--) {
+        const double *R = F->R[j + 1], *I = P.icog[j], mk = P.mass[j];
+        double c[3];
+        cog_point(F, j, c);
+        double cc = dot3(c, c);
+        /* R diag(I) R^T, entry (a, b) = sum_k R_ak I_k R_bk */
+#define RIR(a, b) (R[3 * a] * I[0] * R[3 * b] + R[3 * a + 1] * I[1] * R[3 * b + 1] \
+                   + R[3 * a + 2] * I[2] * R[3 * b + 2])
+        Io[0] += RIR(0, 0) + mk * (cc - c[0] * c[0]);
+        Io[1] += RIR(1, 1) + mk * (cc - c[1] * c[1]);
+        Io[2] += RIR(2, 2) + mk * (cc - c[2] * c[2]);
+        Io[3] += RIR(0, 1) - mk * c[0] * c[1];
+        Io[4] += RIR(1, 2) - mk * c[1] * c[2];
+        Io[5] += RIR(0, 2) - mk * c[0] * c[2];
+#undef RIR
+        for (int k = 0; k < 3; k++)
+            h[k] += mk * c[k];
+        m += mk;
+        const double *w = z[j];
+        double L[3], p[3], t[3];
+        L[0] = Io[0] * w[0] + Io[3] * w[1] + Io[5] * w[2];
+        L[1] = Io[3] * w[0] + Io[1] * w[1] + Io[4] * w[2];
+        L[2] = Io[5] * w[0] + Io[4] * w[1] + Io[2] * w[2];
+        cross3(h, v[j], t);
+        for (int k = 0; k < 3; k++)
+            L[k] += t[k];
+        cross3(w, h, t);
+        for (int k = 0; k < 3; k++)
+            p[k] = m * v[j][k] + t[k];
+        for (int i = 0; i <= j; i++)
+            M[NJ * i + j] = M[NJ * j + i] = dot3(z[i], L) + dot3(v[i], p);
+        M[NJ * j + j] += P.armature[j];
+    }
+}
+
+static const char *k_inertia(const double *const *in, double *M)
+{
+    Frames F;
+    chain(in[0], NJ, &F);
+    inertia_matrix(&F, M);
+    return NULL;
+}
+
+/*
+ * C with Christoffel symbols, C_ij = sum_k Gamma_ijk qd_k (so dM/dt - 2C is skew-symmetric):
+ * C = sum_i m Jv^T dJv + Jw^T (I_w dJw + (1/2)([w]x I_w - I_w [w]x - [I_w w]x) Jw).
+ * m Jv^T dJv is symmetric in the two velocities already; the angular part is the symmetric
+ * bilinear form whose diagonal is Jw^T (I_w dJw qd + w x I_w w), using
+ * dJw(a) b - dJw(b) a = (Jw a) x (Jw b). Rotor gyroscopic terms are neglected.
+ */
+static const char *k_coriolis(const double *const *in, double *C)
+{
+    const double *qd = in[1];
+    Frames F;
+    double w[NJ + 1][3], vo[NJ + 1][3], zd[NJ][3];
+    chain(in[0], NJ, &F);
+    memset(w[0], 0, sizeof w[0]);
+    memset(vo[0], 0, sizeof vo[0]);
+    for (int i = 0; i < NJ; i++) {
+        double z[3], p[3], t[3];
+        zaxis(F.R[i], z);
+        cross3(w[i], z, zd[i]);  /* d/dt z_i = w_i x z_i */
+        for (int k = 0; k < 3; k++) {
+            w[i + 1][k] = w[i][k] + qd[i] * z[k];
+            p[k] = F.o[i + 1][k] - F.o[i][k];
+        }
+        cross3(w[i + 1], p, t);
+        for (int k = 0; k < 3; k++)
+            vo[i + 1][k] = vo[i][k] + t[k];
+    }
+
+    memset(C, 0, NJ * NJ * sizeof(double));
+    for (int i = 0; i < NJ; i++) {
+        const double *R = F.R[i + 1];
+        const double *I = P.icog[i];
+        double c[3], vc[3], t[3], wl[3], Iwl[3];
+        double Jv[NJ][3], dJv[NJ][3], Jw[NJ][3], IJw[NJ][3], dJw[NJ][3], gyro[NJ][3];
+        cog_point(&F, i, c);
+        for (int k = 0; k < 3; k++)
+            t[k] = c[k] - F.o[i + 1][k];
+        cross3(w[i + 1], t, vc);
+        for (int k = 0; k < 3; k++)
+            vc[k] += vo[i + 1][k];
+        rot_t(R, w[i + 1], wl);  /* angular quantities in link coordinates: I is diagonal */
+        for (int k = 0; k < 3; k++)
+            Iwl[k] = I[k] * wl[k];
+        for (int j = 0; j <= i; j++) {
+            double z[3], p[3], dp[3], u[3], g1[3], g2[3], g3[3];
+            zaxis(F.R[j], z);
+            for (int k = 0; k < 3; k++) {
+                p[k] = c[k] - F.o[j][k];
+                dp[k] = vc[k] - vo[j][k];
+            }
+            cross3(z, p, Jv[j]);
+            cross3(zd[j], p, t);
+            cross3(z, dp, u);
+            for (int k = 0; k < 3; k++)
+                dJv[j][k] = t[k] + u[k];
+            rot_t(R, z, Jw[j]);
+            rot_t(R, zd[j], dJw[j]);
+            for (int k = 0; k < 3; k++)
+                IJw[j][k] = I[k] * Jw[j][k];
+            cross3(wl, IJw[j], g1);
+            cross3(wl, Jw[j], g2);
+            cross3(Iwl, Jw[j], g3);
+            for (int k = 0; k < 3; k++)  /* (1/2)([w] I - I [w] - [I w]) Jw */
+                gyro[j][k] = 0.5 * (g1[k] - I[k] * g2[k] - g3[k]);
+        }
+        for (int a = 0; a <= i; a++)
+            for (int b = 0; b <= i; b++)
+                C[NJ * a + b] += P.mass[i] * dot3(Jv[a], dJv[b]) + dot3(IJw[a], dJw[b])
+                                 + dot3(Jw[a], gyro[b]);
+    }
+    return NULL;
+}
+
+/* Joint-side friction: -(B G^2) qd - Tc(sign qd) |G|, Coulomb part 0 at qd == 0. */
+static void friction_torque(const double *qd, double *tau)
+{
+    for (int i = 0; i < NJ; i++) {
+        double coulomb = qd[i] > 0.0 ? P.coulomb_pos[i] : (qd[i] < 0.0 ? P.coulomb_neg[i] : 0.0);
+        tau[i] = -P.viscous[i] * qd[i] - coulomb;
+    }
+}
+
+static const char *k_friction(const double *const *in, double *tau)
+{
+    friction_torque(in[0], tau);
+    return NULL;
+}
+
+/* Solve M x = b in place (b becomes x) by Cholesky; M is overwritten by its factor. */
+static int cholesky_solve(double *M, double *b)
+{
+    for (int j = 0; j < NJ; j++) {
+        double s = M[NJ * j + j];
+        for (int k = 0; k < j; k++)
+            s -= M[NJ * j + k] * M[NJ * j + k];
+        if (!(s > 0.0))
+            return -1;
+        double ljj = sqrt(s);
+        M[NJ * j + j] = ljj;
+        for (int i = j + 1; i < NJ; i++) {
+            double t = M[NJ * i + j];
+            for (int k = 0; k < j; k++)
+                t -= M[NJ * i + k] * M[NJ * j + k];
+            M[NJ * i + j] = t / ljj;
+        }
+    }
+    for (int i = 0; i < NJ; i++) {  /* L y = b */
+        double s = b[i];
+        for (int k = 0; k < i; k++)
+            s -= M[NJ * i + k] * b[k];
+        b[i] = s / M[NJ * i + i];
+    }
+    for (int i = NJ - 1; i >= 0; i--) {  /* L^T x = y */
+        double s = b[i];
+        for (int k = i + 1; k < NJ; k++)
+            s -= M[NJ * k + i] * b[k];
+        b[i] = s / M[NJ * i + i];
+    }
+    return 0;
+}
+
+/* Forward dynamics (paper eq. 32 plus friction): qdd = M^-1 (tau + friction - C qd - G). */
+static const char *k_accel(const double *const *in, double *qdd)
+{
+    const double *qd = in[1], *tau = in[2];
+    Frames F;
+    double M[NJ * NJ], h[NJ], fr[NJ];
+    chain(in[0], NJ, &F);
+    inertia_matrix(&F, M);
+    newton_euler(&F, qd, ZERO6, h);
+    friction_torque(qd, fr);
+    for (int i = 0; i < NJ; i++)
+        qdd[i] = tau[i] + fr[i] - h[i];
+    if (cholesky_solve(M, qdd) != 0)
+        return "accel: the inertia matrix is not positive definite";
+    return NULL;
+}
+
+/* ---------------------------------------------------------------- inverse kinematics */
+
+#define HOMOGENEOUS_TOL 1e-6
+#define SINGULAR_TOL (20.0 * DBL_EPSILON)  /* as spatialmath's tr2eul */
+#define LIMIT_TOL 1e-9                     /* rad; solutions this close to a limit count */
+#define WRIST_TOL 1e-10                    /* rad; |q5| below this is the wrist singularity */
+
+/* Is T (row-major 4x4) a rigid transform, to HOMOGENEOUS_TOL? */
+static int is_homogeneous(const double *T)
+{
+    double err = fabs(T[12]) + fabs(T[13]) + fabs(T[14]) + fabs(T[15] - 1.0);
+    if (err > HOMOGENEOUS_TOL)
+        return 0;
+    for (int a = 0; a < 3; a++)
+        for (int b = 0; b < 3; b++) {
+            double s = T[a] * T[b] + T[4 + a] * T[4 + b] + T[8 + a] * T[8 + b];
+            if (fabs(s - (a == b)) > HOMOGENEOUS_TOL)
+                return 0;
+        }
+    double det = T[0] * (T[5] * T[10] - T[6] * T[9]) - T[1] * (T[4] * T[10] - T[6] * T[8])
+                 + T[2] * (T[4] * T[9] - T[5] * T[8]);
+    return det > 0.0;
+}
+
+/*
+ * Paper eq. 15: all eight analytic solutions (Paul and Zhang 1986, as rtb's Puma560.ikine_a),
+ * in the order lun, luf, ldn, ldf, run, ruf, rdn, rdf; NaN rows where the pose is out of
+ * reach. Assumes the PUMA structure: a1 = d2 = 0 and a spherical wrist (a4 = a5 = a6 = d5 =
+ * d6 = 0, alpha4 = +pi/2, alpha5 = -pi/2, alpha6 = 0); the lengths come from the table.
+ */
+static const char *k_ikine(const double *const *in, double *out)
+{
+    const double *T = in[0];
+    const double a2 = P.a[1], a3 = P.a[2], d3 = P.d[2], d4 = P.d[3];
+    const double px = T[3], py = T[7], pz = T[11] - P.d[0];
+    if (!is_homogeneous(T))
+        return "T must be a homogeneous transform (orthonormal rotation with det +1, "
+               "last row 0 0 0 1)";
+    for (int k = 0; k < 8 * NJ; k++)
+        out[k] = NAN;
+
+    double r = hypot(px, py);
+    if (r == 0.0 || r < fabs(d3))
+        return NULL;  /* wrist centre closer to the waist axis than the shoulder offset */
+    double phi = atan2(py, px), beta = asin(d3 / r);
+    for (int arm = 0; arm < 2; arm++) {  /* 0: left, 1: right */
+        double q1 = arm ? phi + beta : phi + PI - beta;
+        double c1 = cos(q1), s1 = sin(q1);
+        double v = px * c1 + py * s1;
+        double rr = hypot(v, pz);
+        double cpsi = (a2 * a2 - d4 * d4 - a3 * a3 + v * v + pz * pz) / (2.0 * a2 * rr);
+        if (!(fabs(cpsi) <= 1.0))
+            return NULL;  /* beyond the elbow's reach (the same for both arms) */
+        double psi = acos(cpsi);
+        for (int elbow = 0; elbow < 2; elbow++) {  /* 0: up, 1: down */
+            double n2 = (elbow ? -1.0 : 1.0) * (arm ? 1.0 : -1.0);
+            double q2 = atan2(pz, v) + n2 * psi;
+            double c2 = cos(q2), s2 = sin(q2);
+            double q3 = atan2(a3, d4) - atan2(c2 * v + s2 * pz - a2, c2 * pz - s2 * v);
+            /* wrist rotation W = R03^T R = Rz(q4) Ry(-q5) Rz(q6): ZYZ Euler angles */
+            double q[3] = {q1, q2, q3}, W[9];
+            Frames F;
+            chain(q, 3, &F);
+            for (int row = 0; row < 3; row++)
+                for (int col = 0; col < 3; col++)
+                    W[3 * row + col] = F.R[3][row] * T[col] + F.R[3][3 + row] * T[4 + col]
+                                       + F.R[3][6 + row] * T[8 + col];
+            for (int flip = 0; flip < 2; flip++) {
+                double e1, e2, e3;
+                if (fabs(W[2]) < SINGULAR_TOL && fabs(W[5]) < SINGULAR_TOL) {
+                    /* wrist singular: q4 = 0, the whole rotation about z goes to q6 */
+                    e1 = 0.0;
+                    e2 = atan2(W[2], W[8]);
+                    e3 = atan2(W[3], W[4]);
+                } else {
+                    e1 = flip ? atan2(-W[5], -W[2]) : atan2(W[5], W[2]);
+                    double ce = cos(e1), se = sin(e1);
+                    e2 = atan2(ce * W[2] + se * W[5], W[8]);
+                    e3 = atan2(-se * W[0] + ce * W[3], -se * W[1] + ce * W[4]);
+                }
+                double *row = out + NJ * (4 * arm + 2 * elbow + flip);
+                row[0] = wrap(q1);
+                row[1] = wrap(q2);
+                row[2] = wrap(q3);
+                row[3] = wrap(e1);
+                row[4] = wrap(-e2);
+                row[5] = wrap(e3);
+            }
+        }
+    }
+    return NULL;
+}
+
+/*
+ * The equivalent (mod 2 pi) of angle x within [lo, hi] nearest to p; returns 0 if there is
+ * none. |x + 2 pi k - p| is convex in k, so the constrained optimum is the clamped one.
+ */
+static int nearest_equivalent(double x, double p, double lo, double hi, double *y)
+{
+    double kmin = ceil((lo - LIMIT_TOL - x) / (2.0 * PI));
+    double kmax = floor((hi + LIMIT_TOL - x) / (2.0 * PI));
+    if (kmin > kmax)
+        return 0;
+    double k = fmin(fmax(nearbyint((p - x) / (2.0 * PI)), kmin), kmax);
+    *y = fmin(fmax(x + 2.0 * PI * k, lo), hi);
+    return 1;
+}
+
+/*
+ * At the wrist singularity only the sum q4 + q6 = sum (mod 2 pi) is determined. On each branch
+ * q4 + q6 = sum + 2 pi k, the cost |q4 - p4| + |q6 - p6| is, with t = q4 - p4 and
+ * delta = sum + 2 pi k - p4 - p6, |t| + |delta - t|: convex in t, so the clamp of t = 0 to the
+ * interval the joint limits allow is optimal. Writes the best (q4, q6) over the branches.
+ */
+static void split_wrist(double sum, const double *qp, double *q4, double *q6)
+{
+    const double lo4 = P.qlo[3], hi4 = P.qhi[3], lo6 = P.qlo[5], hi6 = P.qhi[5];
+    double best = INFINITY;
+    double kmin = ceil((lo4 + lo6 - sum) / (2.0 * PI));
+    double kmax = floor((hi4 + hi6 - sum) / (2.0 * PI));
+    for (double k = kmin; k <= kmax; k++) {
+        double branch = sum + 2.0 * PI * k, delta = branch - qp[3] - qp[5];
+        double tlo = fmax(lo4 - qp[3], delta - (hi6 - qp[5]));
+        double thi = fmin(hi4 - qp[3], delta - (lo6 - qp[5]));
+        if (tlo > thi)
+            continue;
+        double t = fmin(fmax(0.0, tlo), thi), cost = fabs(t) + fabs(delta - t);
+        if (cost < best) {
+            best = cost;
+            *q4 = qp[3] + t;
+            *q6 = branch - *q4;
+        }
+    }
+}
+
+/* ---------------------------------------------------------------- Python glue */
+
+/* Get a C-contiguous float64 buffer; 0 on success, -1 with an exception set. */
+static int get_buffer(PyObject *obj, Py_buffer *view, int writable, const char *name)
+{
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) != 0) {
+        PyErr_Format(PyExc_TypeError, "%s must be a C-contiguous float64 buffer%s", name,
+                     writable ? " (writable)" : "");
+        return -1;
+    }
+    if (view->itemsize != sizeof(double) || view->format == NULL
+        || strcmp(view->format, "d") != 0) {
+        PyBuffer_Release(view);
+        PyErr_Format(PyExc_TypeError, "%s must hold float64 values", name);
+        return -1;
+    }
+    return 0;
+}
+
+static int all_finite(const double *x, Py_ssize_t n)
+{
+    for (Py_ssize_t k = 0; k < n; k++)
+        if (!isfinite(x[k]))
+            return 0;
+    return 1;
+}
+
+typedef const char *(*kernel_t)(const double *const *in, double *out);
+
+typedef struct {
+    const char *func;    /* Python-level name, for messages */
+    int nin;             /* number of input arguments */
+    const char *names[3];
+    Py_ssize_t in_size;  /* doubles per state of every input */
+    Py_ssize_t out_size; /* doubles per state of the output */
+    int finite_out;      /* the output must be finite */
+    kernel_t kernel;
+} Spec;
+
+/* Release the first n views of v. */
+static void release(Py_buffer *v, int n)
+{
+    for (int k = 0; k < n; k++)
+        PyBuffer_Release(&v[k]);
+}
+
+/* Run spec's kernel over the states of args (inputs..., output). */
+static PyObject *run(const Spec *s, PyObject *const *args, Py_ssize_t nargs)
+{
+    Py_buffer v[4] = {{0}};
+    const char *err = NULL;
+    int got = 0;
+    if (!P.ready) {
+        PyErr_SetString(PyExc_RuntimeError, "srtk_cli._puma560.setup() has not been called");
+        return NULL;
+    }
+    if (nargs != s->nin + 1) {
+        PyErr_Format(PyExc_TypeError, "%s expects %d arguments", s->func, s->nin + 1);
+        return NULL;
+    }
+    for (; got <= s->nin; got++)
+        if (get_buffer(args[got], &v[got], got == s->nin,
+                       got == s->nin ? "out" : s->names[got]) != 0) {
+            release(v, got);
+            return NULL;
+        }
+    Py_ssize_t len = v[0].len / (Py_ssize_t)sizeof(double);
+    Py_ssize_t n = len / s->in_size;
+    if (len != n * s->in_size || v[s->nin].len != n * s->out_size * (Py_ssize_t)sizeof(double)) {
+        release(v, got);
+        PyErr_Format(PyExc_ValueError, "%s: buffer sizes do not match", s->func);
+        return NULL;
+    }
+    for (int k = 0; k < s->nin; k++) {
+        if (v[k].len != v[0].len) {
+            release(v, got);
+            PyErr_Format(PyExc_ValueError, "%s: %s must have the shape of %s", s->func,
+                         s->names[k], s->names[0]);
+            return NULL;
+        }
+        if (!all_finite((const double *)v[k].buf, len)) {
+            release(v, got);
+            PyErr_Format(PyExc_ValueError, "%s: %s must be finite (it contains NaN or inf)",
+                         s->func, s->names[k]);
+            return NULL;
+        }
+    }
+    double *out = (double *)v[s->nin].buf;
+    for (Py_ssize_t i = 0; i < n && err == NULL; i++) {
+        const double *in[3];
+        for (int k = 0; k < s->nin; k++)
+            in[k] = (const double *)v[k].buf + i * s->in_size;
+        err = s->kernel(in, out + i * s->out_size);
+    }
+    if (err == NULL && s->finite_out && !all_finite(out, n * s->out_size))
+        err = "the result overflowed (inputs too large in magnitude)";
+    release(v, got);
+    if (err != NULL) {
+        PyErr_Format(PyExc_ValueError, "%s: %s", s->func, err);
+        return NULL;
+    }
+    Py_RETURN_NONE;
+}
+
+#define DEFINE(fn, nin_, n0, n1, n2, insz, outsz, fin)                                       \
+    static const Spec spec_##fn = {#fn, nin_, {n0, n1, n2}, insz, outsz, fin, k_##fn};      \
+    static PyObject *py_##fn(PyObject *self, PyObject *const *args, Py_ssize_t nargs)      \
+    {                                                                                      \
+        (void)self;                                                                        \
+        return run(&spec_##fn, args, nargs);                                               \
+    }
+
+DEFINE(fkine, 1, "q", NULL, NULL, NJ, 16, 1)
+DEFINE(jacobian, 1, "q", NULL, NULL, NJ, NJ * NJ, 1)
+DEFINE(gravity, 1, "q", NULL, NULL, NJ, NJ, 1)
+DEFINE(inertia, 1, "q", NULL, NULL, NJ, NJ * NJ, 1)
+DEFINE(rne, 3, "q", "qd", "qdd", NJ, NJ, 1)
+DEFINE(coriolis, 2, "q", "qd", NULL, NJ, NJ * NJ, 1)
+DEFINE(friction, 1, "qd", NULL, NULL, NJ, NJ, 1)
+DEFINE(accel, 3, "q", "qd", "tau", NJ, NJ, 1)
+DEFINE(ikine, 1, "T", NULL, NULL, 16, 8 * NJ, 0)
+
+/*
+ * nearest(T, q_present, out) -> status: eq. 16, the solution within the joint limits with the
+ * smallest sum |q - q_present|, each angle moved by multiples of 2 pi to its equivalent nearest
+ * q_present within its limits; at the wrist singularity (|q5| < WRIST_TOL) q4 and q6 share
+ * their determined sum so as to change least (split_wrist).
+ * Status 0: found (written to out); -1: no finite solution (out of reach); > 0: finite
+ * solutions exist but none within the limits, and bit 6 s + j is set where joint j (0-based)
+ * of solution s has no equivalent within its limits.
+ */
+static PyObject *py_nearest(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    static const char *const names[3] = {"T", "q_present", "out"};
+    static const Py_ssize_t sizes[3] = {16, NJ, NJ};
+    Py_buffer v[3];
+    double sols[8 * NJ];
+    (void)self;
+    if (!P.ready) {
+        PyErr_SetString(PyExc_RuntimeError, "srtk_cli._puma560.setup() has not been called");
+        return NULL;
+    }
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "nearest expects 3 arguments");
+        return NULL;
+    }
+    for (int k = 0; k < 3; k++) {
+        if (get_buffer(args[k], &v[k], k == 2, names[k]) != 0) {
+            release(v, k);
+            return NULL;
+        }
+        if (v[k].len != sizes[k] * (Py_ssize_t)sizeof(double)) {
+            release(v, k + 1);
+            PyErr_Format(PyExc_ValueError, "ikine_nearest: %s must hold %zd values", names[k],
+                         sizes[k]);
+            return NULL;
+        }
+        if (k < 2 && !all_finite((const double *)v[k].buf, sizes[k])) {
+            release(v, k + 1);
+            PyErr_Format(PyExc_ValueError,
+                         "ikine_nearest: %s must be finite (it contains NaN or inf)", names[k]);
+            return NULL;
+        }
+    }
+    const double *in[1] = {(const double *)v[0].buf};
+    const double *qp = (const double *)v[1].buf;
+    double *out = (double *)v[2].buf;
+    const char *err = k_ikine(in, sols);
+    long long status = -1;
+    double best = INFINITY;
+    for (int s = 0; s < 8 && err == NULL; s++) {
+        double cand[NJ], cost = 0.0;
+        long long bad = 0;
+        double *q = sols + NJ * s;
+        if (!isfinite(q[0]))
+            continue;
+        if (fabs(q[4]) < WRIST_TOL)
+            split_wrist(q[3] + q[5], qp, &q[3], &q[5]);
+        for (int j = 0; j < NJ; j++) {
+            if (nearest_equivalent(q[j], qp[j], P.qlo[j], P.qhi[j], &cand[j]))
+                cost += fabs(cand[j] - qp[j]);
+            else
+                bad |= 1LL << (NJ * s + j);
+        }
+        if (bad == 0 && cost < best) {
+            best = cost;
+            memcpy(out, cand, sizeof cand);
+        }
+        status = (status == -1 ? 0 : status) | bad;
+    }
+    release(v, 3);
+    if (err != NULL) {
+        PyErr_Format(PyExc_ValueError, "ikine_nearest: %s", err);
+        return NULL;
+    }
+    return PyLong_FromLongLong(isfinite(best) ? 0 : status);
+}
+
+/* setup(d, a, alpha, mass, cog, icog, armature, viscous, coulomb_pos, coulomb_neg, qlim, g) */
+static PyObject *py_setup(PyObject *self, PyObject *args)
+{
+    static const char *const names[11] = {"d", "a", "alpha", "mass", "cog", "icog",
+                                          "armature", "viscous", "coulomb_pos", "coulomb_neg",
+                                          "qlim"};
+    static const Py_ssize_t sizes[11] = {NJ, NJ, NJ, NJ, 3 * NJ, 3 * NJ, NJ, NJ, NJ, NJ,
+                                         2 * NJ};
+    PyObject *obj[11];
+    Py_buffer v[11];
+    double g;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOOd:setup", &obj[0], &obj[1], &obj[2], &obj[3],
+                          &obj[4], &obj[5], &obj[6], &obj[7], &obj[8], &obj[9], &obj[10], &g))
+        return NULL;
+    for (int k = 0; k < 11; k++) {
+        if (get_buffer(obj[k], &v[k], 0, names[k]) != 0) {
+            release(v, k);
+            return NULL;
+        }
+        if (v[k].len != sizes[k] * (Py_ssize_t)sizeof(double)
+            || !all_finite((const double *)v[k].buf, sizes[k])) {
+            release(v, k + 1);
+            PyErr_Format(PyExc_ValueError, "setup: %s must hold %zd finite values", names[k],
+                         sizes[k]);
+            return NULL;
+        }
+    }
+    const double *x[11];
+    for (int k = 0; k < 11; k++)
+        x[k] = (const double *)v[k].buf;
+    for (int i = 0; i < NJ; i++) {
+        P.d[i] = x[0][i];
+        P.a[i] = x[1][i];
+        P.ca[i] = cos(x[2][i]);
+        P.sa[i] = sin(x[2][i]);
+        P.mass[i] = x[3][i];
+        for (int k = 0; k < 3; k++) {
+            P.cog[i][k] = x[4][3 * i + k];
+            P.icog[i][k] = x[5][3 * i + k];
+        }
+        P.armature[i] = x[6][i];
+        P.viscous[i] = x[7][i];
+        P.coulomb_pos[i] = x[8][i];
+        P.coulomb_neg[i] = x[9][i];
+        P.qlo[i] = x[10][i];
+        P.qhi[i] = x[10][NJ + i];
+    }
+    P.gravity = g;
+    P.ready = 1;
+    release(v, 11);
+    Py_RETURN_NONE;
+}
+
+#define FAST(fn, doc) {#fn, (PyCFunction)(void (*)(void))py_##fn, METH_FASTCALL, doc}
+
+static PyMethodDef methods[] = {
+    {"setup", py_setup, METH_VARARGS,
+     "setup(d, a, alpha, mass, cog, icog, armature, viscous, coulomb_pos, coulomb_neg, qlim, "
+     "gravity): load the joint-side parameter table (float64 buffers)."},
+    FAST(fkine, "fkine(q, out): flange poses (4x4) of N states."),
+    FAST(jacobian, "jacobian(q, out): geometric Jacobians (6x6) of N states."),
+    FAST(gravity, "gravity(q, out): gravity torques of N states."),
+    FAST(inertia, "inertia(q, out): joint-space inertia matrices of N states."),
+    FAST(rne, "rne(q, qd, qdd, out): inverse dynamics of N states."),
+    FAST(coriolis, "coriolis(q, qd, out): Coriolis matrices of N states."),
+    FAST(friction, "friction(qd, out): joint friction torques of N states."),
+    FAST(accel, "accel(q, qd, tau, out): forward dynamics of N states."),
+    FAST(ikine, "ikine(T, out): the eight IK solutions (8x6) of N poses."),
+    FAST(nearest, "nearest(T, q_present, out) -> status: eq. 16 (0 found, -1 out of reach, "
+                  "> 0 bit mask of the joints outside their limits)."),
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_puma560",
+    "Compiled kernels of the PUMA 560 model; use srtk_cli.puma560.", -1, methods,
+    NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__puma560(void)
+{
+    return PyModule_Create(&module);
+}
