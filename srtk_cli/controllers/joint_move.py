@@ -1,0 +1,429 @@
+"""Joint control mode (paper section 3.3): a quintic joint move under the PD law of eq. (11).
+
+The trajectory (eqs. 5-10) comes from `srtk_cli.trajectories`: T = MS * delta_max with
+delta_max in degrees, q_initial taken from the arm at the first cycle. The control law:
+
+    law="paper":        tau = Kp (q_d - q) + Kd (qd_d - qd) + ff + G(q)              eq. (11)
+    law="compensated":  the same, plus -friction(qd_d) during the motion and, from t = T on,
+                        an integral term Ki * integral(q_d - q) (the default)
+
+with the feed-forward ff = qdd_d exactly as the paper writes it (feedforward="paper", the
+default), or the physically consistent M(q) qdd_d (feedforward="inertia").
+
+Why the default compensates friction: Coulomb friction at the joints of this arm is large
+(Tc |G|: 27 N m on joint 1, 14 N m on joint 2, 7 N m on joint 3) and a joint at rest sticks
+until the torque on it exceeds that level, so the bare PD law of eq. (11) stops short of the
+target by up to Tc |G| / Kp (0.5 deg on joint 1 with the default gains). The compensated law
+cancels the model's friction on the desired velocity while moving (it is zero at rest, where
+qd_d == 0 exactly), then removes what is left with integral action while it settles.
+Anti-windup: the integral runs only after T, its torque is clamped to twice the joint's Coulomb
+level (`MoveLimits.integral_max`, the largest disturbance it is there to cancel: gravity is in
+the model), and a joint's integral restarts from zero when its error changes sign (the torque
+that broke it free would otherwise push it on past the target, into a stick-slip hunt).
+The move is done once every joint is within `tolerance_deg` of the target and at rest (|qd|
+below `SETTLE_SPEED`) for `SETTLE_CYCLES` consecutive cycles, or `settle_timeout` s after T;
+the summary then says whether it settled and gives the final error.
+
+Gains (`Gains`, per joint): kp in N m/rad (positive), kd in N m s/rad, ki in N m/(rad s); a
+gains file is TOML with exactly these three keys, six numbers each (`load_gains`). The default
+kp, kd are the hold mode's (a ~30 rad/s loop), so the stiffness does not change when the loop
+switches to holding; ki = 20/s * kp, an integral time of 50 ms, below the third-order
+Routh-Hurwitz bound ki < kp kd / M_jj on every joint over the workspace.
+
+Measured on the simulated arm (tests/test_joint_move.py and 90 random moves at 1-2 times the
+minimum scale), default gains and law: every move ends within 0.031 deg of its target (truth),
+settling 0.02-1.0 s after T. Stated bound on the peak tracking error |q_d - q| of joint j
+(default gains, compensated law), with margin over the worst measured (0.87 of it):
+
+    feedforward="inertia":  0.25 deg (measured at most 0.13 deg);
+    feedforward="paper":    0.25 deg + max over the move of |((M(q_d) - I) qdd_d)_j| / Kp_j,
+
+the second term being the static response to the bare qdd_d's misfeed (the wrist joints, of
+~0.2 kg m^2, are fed five times the torque they need: up to 1.6 deg measured at the minimum
+scale). With law="paper" a joint comes to rest wherever Kp |q_final - q| <= its Coulomb level,
+up to 0.5 deg short on joint 1.
+
+Validation, before anything moves (ValueError naming the joint and the limit): a target of
+wrong length, not finite, or outside the joint limits less the safety margin; a movement scale
+that is not a positive number, or too small for the move. The minimum scale (`min_scale`)
+keeps the quintic's peak velocity 1.875 |delta_j| / T within `VELOCITY_FRACTION` of the
+safety's speed limit qd_max, and its peak acceleration (10 / sqrt 3) |delta_j| / T^2 within
+`allowed_acceleration`: the acceleration that `ACCEL_TORQUE_FRACTION` of the torque left after
+the largest gravity and Coulomb torques gives to the largest inertia M_jj over the workspace
+(bounds sampled over the joint ranges, with `BOUND_MARGIN`), and, with the paper's
+feed-forward, the acceleration whose misfeed would cost a tracking error of
+`TRACKING_FRACTION` of the safety's following-error limit (this binds on the wrist, whose
+inertia is ~0.2 kg m^2, not 1). The rest of the torque range is left for the feedback terms
+and the Coriolis and centripetal torques. Short moves need larger scales: T = MS delta_max, so
+the peak acceleration grows as 1 / (MS^2 delta_max). A target within the tolerance of the
+present position is a zero-length move (T = 0), never refused.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import numbers
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from srtk_cli.calibration import ArmConstants, load_constants
+from srtk_cli.controllers.base import Controller
+from srtk_cli.controllers.hold import KD_DEFAULT, KP_DEFAULT
+from srtk_cli.puma560 import GEAR, QLIM, TC_NEG, TC_POS, friction, gravity, inertia
+from srtk_cli.trajectories import Quintic
+from srtk_cli.types import ArmState, ControlOutput
+
+KI_DEFAULT = 20.0 * KP_DEFAULT  # N m/(rad s)
+VELOCITY_FRACTION = 0.8  # of the safety's qd_max, for the quintic's peak velocity
+ACCEL_TORQUE_FRACTION = 0.5  # of the torque left after gravity and Coulomb friction
+TRACKING_FRACTION = 0.25  # of the following-error limit, for the paper feed-forward's misfeed
+BOUND_MARGIN = 1.1  # on the sampled workspace bounds of M_jj and |G_j|
+PEAK_VELOCITY = 1.875  # max of eq. (9)'s polynomial: peak qd = 1.875 delta / T
+PEAK_ACCELERATION = 10.0 / math.sqrt(3.0)  # max of eq. (10)'s: peak qdd = 5.774 delta / T^2
+SETTLE_SPEED = 0.01  # rad/s: a joint slower than this counts as at rest
+SETTLE_CYCLES = 20  # consecutive cycles within tolerance and at rest
+LAWS = ("paper", "compensated")
+FEEDFORWARDS = ("paper", "inertia")
+_JOINTS = range(6)
+_ZERO6 = np.zeros(6)
+_ZERO6.flags.writeable = False
+
+
+def _numbers(value: object) -> np.ndarray | None:
+    """`value` as a float array if it is numbers (not bools or strings), else None."""
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError):
+        return None
+    return arr.astype(float) if arr.dtype.kind in "iuf" else None
+
+
+def is_positive_number(value: object) -> bool:
+    """Whether `value` is a finite positive real number (not a bool)."""
+    return (
+        isinstance(value, numbers.Real)
+        and not isinstance(value, bool)
+        and math.isfinite(value)
+        and value > 0
+    )
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Per-joint gains (6,) each: kp N m/rad (> 0), kd N m s/rad, ki N m/(rad s) (>= 0)."""
+
+    kp: np.ndarray
+    kd: np.ndarray
+    ki: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("kp", "kd", "ki"):
+            value = getattr(self, name)
+            arr = _numbers(value)
+            if arr is None or arr.shape != (6,) or not np.all(np.isfinite(arr)):
+                raise ValueError(f"gains: {name} must be 6 finite numbers, got {value!r}")
+            bad = arr <= 0 if name == "kp" else arr < 0
+            if bad.any():
+                j = int(np.flatnonzero(bad)[0])
+                sign = "positive" if name == "kp" else "non-negative"
+                raise ValueError(f"gains: {name} of joint {j + 1} must be {sign}, got {arr[j]}")
+            arr.flags.writeable = False
+            object.__setattr__(self, name, arr)
+
+    def as_dict(self) -> dict[str, list[float]]:
+        """JSON-serialisable copy."""
+        return {"kp": self.kp.tolist(), "kd": self.kd.tolist(), "ki": self.ki.tolist()}
+
+
+DEFAULT_GAINS = Gains(KP_DEFAULT, KD_DEFAULT, KI_DEFAULT)
+
+
+def load_gains(path: str | Path) -> Gains:
+    """Read a TOML gains file: keys kp (N m/rad), kd (N m s/rad), ki (N m/(rad s)), 6 each."""
+    path = Path(path)
+    try:
+        with path.open("rb") as f:
+            doc = tomllib.load(f)
+    except FileNotFoundError:
+        raise ValueError(f"gains file not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    unknown = sorted(set(doc) - {"kp", "kd", "ki"})
+    if unknown:
+        raise ValueError(f"{path}: unknown key(s) {', '.join(unknown)} (expected kp, kd, ki)")
+    missing = [k for k in ("kp", "kd", "ki") if k not in doc]
+    if missing:
+        raise ValueError(f"{path}: missing key(s) {', '.join(missing)}")
+    try:
+        return Gains(doc["kp"], doc["kd"], doc["ki"])
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
+@dataclass(frozen=True)
+class MoveLimits:
+    """The limits a joint move is validated against (per joint unless noted)."""
+
+    q_low: np.ndarray  # rad: lowest allowed target (QLIM plus the safety margin)
+    q_high: np.ndarray  # rad
+    qd_max: np.ndarray  # rad/s: allowed peak trajectory speed
+    qdd_max: np.ndarray  # rad/s^2: allowed peak trajectory acceleration (torque budget)
+    misfeed: np.ndarray  # (6, 6) max |M_jk - I_jk| over the workspace: bare qdd_d's misfeed
+    tracking_error_max: float  # rad: allowed static error from that misfeed
+    integral_max: np.ndarray  # N m: clamp of the integral torque (anti-windup)
+
+
+@functools.cache
+def _workspace_bounds() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Highest M_jj(q), highest |M(q) - I| element by element, and highest |G_j(q)| over the
+    joint ranges (a seeded sample of 4096 poses, widened by BOUND_MARGIN)."""
+    q = np.random.default_rng(560).uniform(QLIM[0], QLIM[1], (4096, 6))
+    m = inertia(q)
+    m_diag_max = m[:, _JOINTS, _JOINTS].max(axis=0)
+    misfeed = np.abs(m - np.eye(6)).max(axis=0)
+    g_max = np.abs(gravity(q)).max(axis=0)
+    return BOUND_MARGIN * m_diag_max, BOUND_MARGIN * misfeed, BOUND_MARGIN * g_max
+
+
+def _coulomb_levels() -> np.ndarray:
+    """The larger of each joint's two Coulomb friction levels at the joint, N m."""
+    return np.maximum(TC_POS, -TC_NEG) * np.abs(GEAR)
+
+
+def move_limits(constants: ArmConstants) -> MoveLimits:
+    """The limits of a joint move on the arm described by `constants` (see the module doc)."""
+    m_max, misfeed, g_max = _workspace_bounds()
+    coulomb = _coulomb_levels()
+    return MoveLimits(
+        q_low=QLIM[0] + constants.joint_margin,
+        q_high=QLIM[1] - constants.joint_margin,
+        qd_max=VELOCITY_FRACTION * constants.qd_max,
+        qdd_max=ACCEL_TORQUE_FRACTION * (constants.tau_max - g_max - coulomb) / m_max,
+        misfeed=misfeed,
+        tracking_error_max=TRACKING_FRACTION * constants.following_error_max,
+        integral_max=2.0 * coulomb,
+    )
+
+
+def allowed_acceleration(limits: MoveLimits, kp: np.ndarray, feedforward: str) -> np.ndarray:
+    """Peak trajectory acceleration allowed per joint, rad/s^2, for a feed-forward option
+    (with the paper's, it depends on the position gains `kp`)."""
+    if feedforward == "inertia":
+        return limits.qdd_max
+    by_misfeed = limits.tracking_error_max * kp / np.diag(limits.misfeed)
+    return np.minimum(limits.qdd_max, by_misfeed)
+
+
+def check_target(q_final: np.ndarray, limits: MoveLimits) -> np.ndarray:
+    """`q_final` as a float (6,) array, or ValueError naming the joint and the limit."""
+    arr = _numbers(q_final)
+    if arr is None or arr.shape != (6,):
+        raise ValueError(f"move-joint: the target must be 6 joint angles, got {q_final!r}")
+    for j in _JOINTS:
+        if not math.isfinite(arr[j]):
+            raise ValueError(f"move-joint: joint {j + 1} target is not a number ({arr[j]})")
+        if not limits.q_low[j] <= arr[j] <= limits.q_high[j]:
+            raise ValueError(
+                f"move-joint: joint {j + 1} target {math.degrees(arr[j]):.3f} deg is outside "
+                f"its range {math.degrees(limits.q_low[j]):.3f} .. "
+                f"{math.degrees(limits.q_high[j]):.3f} deg (joint limits less the safety margin)"
+            )
+    return arr
+
+
+def min_scale(
+    q_initial: np.ndarray, q_final: np.ndarray, qd_max: np.ndarray, qdd_max: np.ndarray
+) -> tuple[float, int, str]:
+    """The smallest movement scale (s/deg) for a move, the joint (0-based) and limit setting it.
+
+    From peak qd = 1.875 |delta_j| / T <= qd_max_j and peak qdd = 5.774 |delta_j| / T^2 <=
+    qdd_max_j with T = MS delta_max (eqs. 5-6, delta_max in degrees). A zero-length move
+    has no minimum: (0.0, -1, "").
+    """
+    delta = np.abs(np.asarray(q_final, dtype=float) - np.asarray(q_initial, dtype=float))
+    delta_max_deg = math.degrees(float(delta.max()))
+    if delta_max_deg == 0.0:
+        return 0.0, -1, ""
+    by_velocity = PEAK_VELOCITY * delta / qd_max / delta_max_deg
+    by_accel = np.sqrt(PEAK_ACCELERATION * delta / qdd_max) / delta_max_deg
+    jv, ja = int(np.argmax(by_velocity)), int(np.argmax(by_accel))
+    if by_velocity[jv] >= by_accel[ja]:
+        return float(by_velocity[jv]), jv, f"peak speed limit {qd_max[jv]:.3g} rad/s"
+    return float(by_accel[ja]), ja, f"peak acceleration limit {qdd_max[ja]:.3g} rad/s^2"
+
+
+def joint_pd(
+    q: np.ndarray,
+    qd: np.ndarray,
+    q_d: np.ndarray,
+    qd_d: np.ndarray,
+    kp: np.ndarray,
+    kd: np.ndarray,
+) -> np.ndarray:
+    """The feedback and gravity part of eq. (11): Kp (q_d - q) + Kd (qd_d - qd) + G(q)."""
+    return kp * (q_d - q) + kd * (qd_d - qd) + gravity(q)
+
+
+class JointMove(Controller):
+    """A quintic move to `q_final` (rad, (6,)) at movement scale `scale` (s/deg), eqs. (5)-(11).
+
+    Options: `gains` (default `DEFAULT_GAINS`), `feedforward` "paper" (qdd_d, as eq. 11) or
+    "inertia" (M(q) qdd_d), `law` "compensated" (default) or "paper" (eq. 11 alone),
+    `tolerance_deg` and `settle_timeout` (s after T) for the end of the move. `limits` (from
+    `move_limits`) default to those of the default calibration file. With `q_initial` (the
+    arm's present position) given, the scale is validated here; the move itself always starts
+    from the q of the first cycle, where a scale too small for the actual move ends the run at
+    once, holding the arm, with `summary()["refused"]` saying why.
+    """
+
+    mode = "move-joint"
+
+    def __init__(
+        self,
+        q_final: np.ndarray,
+        scale: float,
+        gains: Gains | None = None,
+        feedforward: str = "paper",
+        *,
+        law: str = "compensated",
+        limits: MoveLimits | None = None,
+        q_initial: np.ndarray | None = None,
+        tolerance_deg: float = 0.03,
+        settle_timeout: float = 2.0,
+    ) -> None:
+        self._limits = move_limits(load_constants()) if limits is None else limits
+        self.q_final = check_target(q_final, self._limits)
+        self.q_final.flags.writeable = False
+        if isinstance(scale, bool) or not isinstance(scale, numbers.Real):
+            raise ValueError(f"move-joint: the movement scale must be a number, not {scale!r}")
+        if not (math.isfinite(scale) and scale > 0):
+            raise ValueError(f"move-joint: the movement scale must be positive s/deg, not {scale}")
+        self.scale = float(scale)
+        gains = DEFAULT_GAINS if gains is None else gains
+        if not isinstance(gains, Gains):
+            raise ValueError(f"move-joint: gains must be a Gains, got {gains!r}")
+        self.kp, self.kd, self.ki = gains.kp, gains.kd, gains.ki
+        if feedforward not in FEEDFORWARDS:
+            raise ValueError(f"move-joint: feedforward must be one of {FEEDFORWARDS}")
+        if law not in LAWS:
+            raise ValueError(f"move-joint: law must be one of {LAWS}")
+        for name, value in (("tolerance_deg", tolerance_deg), ("settle_timeout", settle_timeout)):
+            if not is_positive_number(value):
+                raise ValueError(f"move-joint: {name} must be a positive number, not {value!r}")
+        self.feedforward = feedforward
+        self.law = law
+        self.tolerance = math.radians(tolerance_deg)
+        self.settle_timeout = float(settle_timeout)
+        self.qdd_allowed = allowed_acceleration(self._limits, self.kp, feedforward)
+        if q_initial is not None:
+            self.plan(q_initial)
+        self._traj: Quintic | None = None
+        self.q_initial: np.ndarray | None = None
+        self.refused: str | None = None
+        self.settled = False
+        self.settle_time = math.nan  # s after T
+        self._integral = np.zeros(6)  # N m: the integral term's torque
+        self._error_prev = np.zeros(6)
+        self._t_prev = 0.0
+        self._in_tol = 0
+        self._peak = np.zeros(6)
+        self._error = np.full(6, np.nan)
+
+    def min_scale(self, q_initial: np.ndarray) -> tuple[float, int, str]:
+        """`min_scale` for the move from `q_initial` with this controller's feed-forward."""
+        return min_scale(q_initial, self.q_final, self._limits.qd_max, self.qdd_allowed)
+
+    def plan(self, q_initial: np.ndarray) -> Quintic:
+        """The trajectory from `q_initial`, or ValueError if the scale is too small for it.
+
+        A target within the tolerance of `q_initial` is a zero-length move: the desired
+        position is the target from the start (T = 0), and the move only settles.
+        """
+        q = _numbers(q_initial)
+        if q is None or q.shape != (6,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"move-joint: q_initial must be 6 finite angles, not {q_initial!r}")
+        if np.all(np.abs(self.q_final - q) <= self.tolerance):
+            return Quintic(self.q_final, self.q_final, 0.0)
+        lowest, j, what = self.min_scale(q)
+        if self.scale < lowest:
+            raise ValueError(
+                f"move-joint: movement scale {self.scale:.4g} s/deg is below the minimum "
+                f"{lowest:.4g} s/deg for this move: joint {j + 1} would exceed its {what}"
+            )
+        return Quintic.joint_move(q, self.q_final, self.scale)
+
+    def _start(self, q: np.ndarray, qd: np.ndarray) -> ControlOutput | None:
+        """First cycle: plan from the present q, or refuse and hold it (a done output)."""
+        self.q_initial = q
+        try:
+            self._traj = self.plan(q)
+        except ValueError as exc:
+            self.refused = str(exc)
+            self._error = self.q_final - q
+            tau = joint_pd(q, qd, q, _ZERO6, self.kp, self.kd)
+            return ControlOutput(tau, q, _ZERO6, _ZERO6, done=True)
+        return None
+
+    def update(self, state: ArmState, t: float) -> ControlOutput:
+        """The torque of eq. (11), and the compensation terms of law="compensated"."""
+        q, qd = state.q, state.qd
+        if self._traj is None and (refusal := self._start(q.copy(), qd)) is not None:
+            return refusal
+        q_d, qd_d, qdd_d = self._traj(t)
+        ff = inertia(q) @ qdd_d if self.feedforward == "inertia" else qdd_d
+        tau = joint_pd(q, qd, q_d, qd_d, self.kp, self.kd) + ff  # eq. (11)
+        error = q_d - q
+        np.maximum(self._peak, np.abs(error), out=self._peak)
+        self._error = self.q_final - q
+        T = self._traj.duration
+        if self.law == "compensated":
+            tau -= friction(qd_d)
+        done = False
+        if t >= T:
+            if self.law == "compensated":
+                tau += self._integrate(error, t - max(self._t_prev, T))
+            at_rest = np.all(np.abs(self._error) <= self.tolerance) and np.all(
+                np.abs(qd) <= SETTLE_SPEED
+            )
+            self._in_tol = self._in_tol + 1 if at_rest else 0
+            if self._in_tol >= SETTLE_CYCLES:
+                self.settled = True
+                self.settle_time = t - T
+            done = self.settled or t - T >= self.settle_timeout
+        self._t_prev = t
+        return ControlOutput(tau, q_d, qd_d, qdd_d, done=done)
+
+    def _integrate(self, error: np.ndarray, dt: float) -> np.ndarray:
+        """The integral term's torque after a step of `dt` s, with the anti-windup measures."""
+        self._integral[np.sign(error) != np.sign(self._error_prev)] = 0.0
+        self._error_prev = error
+        self._integral += self.ki * error * dt
+        lim = self._limits.integral_max
+        np.clip(self._integral, -lim, lim, out=self._integral)
+        return self._integral
+
+    def summary(self) -> dict[str, Any]:
+        """Final error and peak tracking error per joint (deg), T, gains and law options."""
+        traj, q0 = self._traj, self.q_initial
+        return {
+            "mode": self.mode,
+            "refused": self.refused,
+            "q_initial_deg": None if q0 is None else np.degrees(q0).tolist(),
+            "q_final_deg": np.degrees(self.q_final).tolist(),
+            "scale": self.scale,
+            "duration": None if traj is None else traj.duration,
+            "settled": self.settled,
+            "settle_time": None if math.isnan(self.settle_time) else self.settle_time,
+            "final_error_deg": np.degrees(self._error).tolist(),
+            "peak_tracking_error_deg": np.degrees(self._peak).tolist(),
+            "gains": {"kp": self.kp.tolist(), "kd": self.kd.tolist(), "ki": self.ki.tolist()},
+            "law": self.law,
+            "feedforward": self.feedforward,
+            "tolerance_deg": math.degrees(self.tolerance),
+            "settle_timeout": self.settle_timeout,
+        }
