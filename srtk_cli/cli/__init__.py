@@ -1,0 +1,64 @@
+"""The `srtk` command: a click group whose subcommands are imported only when they run.
+
+`COMMANDS` maps each subcommand name to its "module:attribute" and its one-line help, so
+`srtk --help` lists every command without importing any (no numpy, h5py or matplotlib at the
+prompt). Each subcommand lives in its own module under `srtk_cli.cli`. An SrtkError raised by
+any subcommand is printed as `srtk: message` and exits with the code of the protocol's table.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+import click
+
+from srtk_cli import __version__
+from srtk_cli.protocol import ERRORS, SrtkError
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "daemon": ("srtk_cli.cli.daemon:daemon", "Start or stop the daemon that owns the arm."),
+    "estop": ("srtk_cli.cli.power:estop", "Emergency stop: cut arm power, set the brakes."),
+    "plot": ("srtk_cli.cli.plot:plot", "Plot a run log."),
+    "power": ("srtk_cli.cli.power:power", "Switch arm power on or off (off sets the brakes)."),
+    "status": ("srtk_cli.cli.status:status", "Show the arm's state and the loop's timing."),
+    "stop": ("srtk_cli.cli.power:stop", "End the current motion now and hold position."),
+}
+
+
+class LazyGroup(click.Group):
+    """A click group that imports a subcommand's module only when that subcommand runs."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted({*COMMANDS, *super().list_commands(ctx)})
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        if name not in COMMANDS:
+            return super().get_command(ctx, name)
+        module, attr = COMMANDS[name][0].split(":")
+        return getattr(importlib.import_module(module), attr)
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        rows = [(name, COMMANDS[name][1]) for name in sorted(COMMANDS)]
+        with formatter.section("Commands"):
+            formatter.write_dl(rows)
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except SrtkError as err:
+            click.echo(f"srtk: {err.message}", err=True)
+            ctx.exit(err.exit_code)
+        except KeyboardInterrupt:
+            click.echo("srtk: interrupted", err=True)
+            ctx.exit(ERRORS["interrupted"].exit_code)
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="srtk")
+def main() -> None:
+    """srtk: simulate and control the PUMA 560 arm from the command line.
+
+    Subcommands talk to the daemon that owns the arm (`srtk daemon start`); one that needs it
+    starts the simulated arm if no daemon runs.
+    """

@@ -1,0 +1,766 @@
+"""The daemon process: owns the arm's loop process, serves clients, logs every run.
+
+Start-up, in this order: check the runtime directory, take the pid-file lock (one daemon per
+runtime directory), probe the socket (a daemon that answers means "already running"; a socket
+nobody answers on is stale and gets replaced), start the loop process (before any thread, so
+it is spawned from a single-threaded process), wait for its first cycle, then start the
+threads and publish the socket atomically with mode 0600 (bind a temporary name, chmod,
+rename).
+
+Threads: one per client connection (plus the one that accepts them); the ring reader, which
+every 20 ms drains the loop's cycle records, feeds the HDF5 logger (it alone touches the
+logger), and updates the status snapshot and the timing statistics; the event thread, which
+drains the loop's events, keeps the recent ones and hands run events to the runs' logs and
+waiting clients. Signal handlers only record the signal; the main thread then stops cleanly:
+motion ends, the arm holds, power goes off with the brakes set, the logs are closed, and the
+socket and pid file are removed.
+
+Commands (see `Daemon._handlers`): hello, status, power, stop, estop, shutdown and run. A run
+builds a controller from `srtk_cli.controllers.CONTROLLERS` by mode name (or a plug-in class
+named "module:Class"): with its `build(params, q)` classmethod if it has one (q: present joint
+angles, rad), else its constructor with the params as keyword arguments.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import importlib
+import itertools
+import json
+import os
+import queue
+import re
+import signal
+import socket
+import struct
+import sys
+import threading
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from srtk_cli import __version__, paths
+from srtk_cli.backends import BACKENDS
+from srtk_cli.controllers import CONTROLLERS, MODE_NAMES, Controller
+from srtk_cli.logger import RunLogger
+from srtk_cli.loop import LoopProcess, LoopProcessError
+from srtk_cli.protocol import (
+    ERRORS,
+    PROTOCOL_VERSION,
+    Connection,
+    PeerClosedError,
+    SrtkError,
+    error_reply,
+    event,
+    jsonable,
+    reply,
+)
+from srtk_cli.safety import fault_names
+from srtk_cli.stats import LoopStats
+
+READ_PERIOD = 0.02  # s between ring drains and event drains
+PROGRESS_PERIOD = 0.2  # s between progress messages to a client waiting on a run
+STATE_TIMEOUT = 5.0  # s to wait for the loop to carry out a power/estop/stop command
+RECENT_EVENTS = 100  # events kept for status
+STATUS_EVENTS = 20  # of which status shows the newest
+_PEERCRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
+
+
+def _say(message: str) -> None:
+    print(f"srtk daemon: {message}", file=sys.stderr, flush=True)
+
+
+@dataclass(eq=False)
+class _Run:
+    """One run: a controller started by a client, with its log and its own loop figures."""
+
+    run_id: int
+    mode: str
+    log: Path
+    owner: int  # the id of the client session that started it
+    wait: bool
+    stats: LoopStats = field(default_factory=LoopStats)
+    t_first: float | None = None  # control time of its first and latest records
+    t_last: float | None = None
+    messages: queue.SimpleQueue = field(default_factory=queue.SimpleQueue)  # events to stream
+    started: threading.Event = field(default_factory=threading.Event)  # its first record came
+    done: threading.Event = field(default_factory=threading.Event)
+    result: dict[str, Any] = field(default_factory=dict)
+
+    def info(self) -> dict[str, Any]:
+        """The run as status shows it."""
+        t = 0.0 if self.t_first is None else self.t_last - self.t_first
+        return {"id": self.run_id, "mode": self.mode, "log": str(self.log), "t": t}
+
+
+@dataclass
+class _Session:
+    """One client connection."""
+
+    conn: Connection
+    client_id: int
+    peer_pid: int
+    rid: Any = None  # id of the request being handled
+    greeted: bool = False
+
+    def send_event(self, kind: str, **fields: Any) -> None:
+        self.conn.send(event(self.rid, kind, **fields))
+
+
+class Daemon:
+    """The daemon of one arm: see the module docstring for its life cycle."""
+
+    def __init__(
+        self,
+        backend: str = "sim",
+        calibration: Path | None = None,
+        rate_hz: float = 1000.0,
+        sim_options: dict[str, Any] | None = None,
+    ) -> None:
+        if backend not in BACKENDS:
+            known = ", ".join(sorted(BACKENDS))
+            raise SrtkError("bad_request", f"unknown backend {backend!r} (known: {known})")
+        self.backend = backend
+        self.calibration = calibration
+        self.rate_hz = rate_hz
+        self.sim_options = sim_options
+        self.socket_path = paths.socket_path()
+        self.pid_path = paths.pid_path()
+        self.started = time.monotonic()
+        self.loop: LoopProcess | None = None
+        self.realtime: dict[str, Any] = {}
+        self.stats = LoopStats()
+        self._lock = threading.Lock()  # guards the snapshot, stats, runs and events below
+        self._latest: np.void | None = None
+        self._runs: dict[int, _Run] = {}
+        self._active: _Run | None = None
+        self._events: deque[dict[str, Any]] = deque(maxlen=RECENT_EVENTS)
+        self._stalls = 0  # stall events since start
+        self._run_ids = itertools.count(1)
+        self._client_ids = itertools.count(1)
+        self._log_requests: queue.SimpleQueue = queue.SimpleQueue()  # for the ring reader
+        self._sessions: set[socket.socket] = set()
+        self._stop_threads = threading.Event()
+        self._signal: int | None = None
+        self._shutdown_requested = False
+        self._pid_fd: int | None = None
+        self._listener: socket.socket | None = None
+        self._threads: list[threading.Thread] = []
+        self._handlers: dict[str, Callable[[_Session, dict[str, Any]], dict[str, Any]]] = {
+            "hello": self._cmd_hello,
+            "status": self._cmd_status,
+            "power": self._cmd_power,
+            "stop": self._cmd_stop,
+            "estop": self._cmd_estop,
+            "shutdown": self._cmd_shutdown,
+            "run": self._cmd_run,
+        }
+
+    # ----------------------------------------------------------------- life cycle
+
+    def run(self) -> int:
+        """Start, serve until a signal, a shutdown request or the loop's death; return the
+        process exit code."""
+        try:
+            self._lock_pid_file()
+            self._refuse_if_answering()
+            signal.signal(signal.SIGTERM, self._record_signal)
+            self._start_loop()
+            signal.signal(signal.SIGINT, self._record_signal)
+            listener = self._bind()
+            self._start_threads()
+            os.rename(listener.getsockname(), self.socket_path)
+            _say(f"pid {os.getpid()}, backend {self.backend}, socket {self.socket_path}")
+            why = self._wait_for_stop()
+            _say(f"stopping: {why}")
+            return 0 if self.loop.alive else 1
+        except SrtkError as err:
+            _say(err.message)
+            return err.exit_code
+        except LoopProcessError as exc:
+            _say(str(exc))
+            return ERRORS["internal"].exit_code
+        finally:
+            self._stop()
+
+    def _lock_pid_file(self) -> None:
+        fd = os.open(self.pid_path, os.O_RDWR | os.O_CREAT, 0o600)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = os.read(fd, 32).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise SrtkError(
+                "already_running",
+                f"a daemon is already running (pid {pid}) on {self.socket_path}",
+            ) from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._pid_fd = fd
+
+    def _refuse_if_answering(self) -> None:
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        probe.settimeout(2.0)
+        try:
+            probe.connect(os.fspath(self.socket_path))
+        except (FileNotFoundError, ConnectionRefusedError):
+            return  # nothing there, or a stale socket that the rename will replace
+        finally:
+            probe.close()
+        raise SrtkError(
+            "already_running", f"another daemon answers on {self.socket_path}; not starting"
+        )
+
+    def _start_loop(self) -> None:
+        # The loop process inherits an ignored SIGINT, so a Ctrl-C at the terminal reaches
+        # only the daemon, which then powers the arm off through the loop in order.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        self.loop = LoopProcess(
+            backend=self.backend,
+            calibration=self.calibration,
+            rate_hz=self.rate_hz,
+            sim_options=self.sim_options,
+        )
+        self.realtime = jsonable(self.loop.start(timeout=60))
+        for key, value in self.realtime.items():
+            if isinstance(value, dict) and "enabled" in value:
+                state = "enabled" if value["enabled"] else "NOT enabled"
+                value = f"{state}: {value.get('detail', '')}"
+            _say(f"real-time {key}: {value}")
+        deadline = time.monotonic() + 30.0
+        while (first := self.loop.ring.latest()) is None:
+            if not self.loop.alive or time.monotonic() > deadline:
+                raise SrtkError("internal", "the loop process started but ran no cycle")
+            time.sleep(0.01)
+        self._latest = first
+
+    def _bind(self) -> socket.socket:
+        temp = self.socket_path.with_name(f".{self.socket_path.name}.{os.getpid()}")
+        with contextlib.suppress(FileNotFoundError):
+            temp.unlink()
+        listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        listener.bind(os.fspath(temp))
+        os.chmod(temp, 0o600)
+        listener.listen(64)
+        listener.settimeout(0.2)
+        self._listener = listener
+        return listener
+
+    def _start_threads(self) -> None:
+        for target, name in (
+            (self._read_ring, "ring-reader"),
+            (self._read_events, "events"),
+            (self._accept, "accept"),
+        ):
+            thread = threading.Thread(target=target, name=name, daemon=True)
+            thread.start()
+            self._threads.append(thread)
+
+    def _record_signal(self, signum: int, frame: Any) -> None:
+        self._signal = signum
+
+    def _wait_for_stop(self) -> str:
+        while True:
+            if self._signal is not None:
+                return f"signal {signal.Signals(self._signal).name}"
+            if self._shutdown_requested:
+                return "shutdown requested"
+            if not self.loop.alive:
+                return "the loop process died"
+            time.sleep(0.1)
+
+    def _stop(self) -> None:
+        """Stop cleanly: no new clients, motion ends, power off with brakes, logs closed."""
+        if self._listener is not None:
+            for path in (self._listener.getsockname(), self.socket_path):  # temporary, public
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(path)
+            self._listener.close()
+        with contextlib.suppress(LoopProcessError):
+            if self.loop is not None and self.loop.alive:
+                self.loop.send(("hold",))
+                self.loop.send(("power", False))
+        if self._threads:  # let the loop carry it out, and the runs it ends close their logs
+            self._wait_state(lambda rec: not rec["power"], timeout=2.0)
+            with self._lock:
+                runs = list(self._runs.values())
+            for run in runs:
+                run.done.wait(2.0)
+        self._stop_threads.set()
+        for thread in self._threads:
+            thread.join(5.0)
+        if self.loop is not None:
+            self.loop.stop(timeout=10.0)
+        with self._lock:
+            sessions = list(self._sessions)
+        for sock in sessions:
+            with contextlib.suppress(OSError):
+                sock.shutdown(socket.SHUT_RDWR)
+        if self._pid_fd is not None:
+            with contextlib.suppress(FileNotFoundError):
+                self.pid_path.unlink()
+            os.close(self._pid_fd)
+
+    # ------------------------------------------------------------ ring and events
+
+    def _read_ring(self) -> None:
+        """Drain cycle records every READ_PERIOD into the logger, the snapshot, the stats."""
+        logger = RunLogger()
+        closing: list[tuple[_Run, dict[str, Any]]] = []
+        while True:
+            final = self._stop_threads.is_set()
+            requests = []
+            while True:
+                try:
+                    requests.append(self._log_requests.get_nowait())
+                except queue.Empty:
+                    break
+            for kind, run, payload in requests:
+                if kind == "open":  # before reading, so the run's first records are kept
+                    self._open_log(logger, run, payload)
+            rows = self.loop.ring.read_new()
+            if len(rows):
+                _guarded("writing records", logger.append, rows)
+                with self._lock:
+                    self.stats.add(rows)
+                    for run in self._runs.values():
+                        mine = rows[rows["run_id"] == run.run_id]
+                        if len(mine):
+                            run.stats.add(mine)
+                            if run.t_first is None:
+                                run.t_first = float(mine["t"][0])
+                                run.started.set()
+                            run.t_last = float(mine["t"][-1])
+                    self._latest = rows[-1]
+            for kind, run, payload in requests:
+                if kind == "event":
+                    what = f"logging event {payload.get('code')}"
+                    _guarded(what, logger.event, run.run_id, payload)
+                elif kind == "close":
+                    closing.append((run, payload))
+            t_now = float(self._latest["t"])
+            for run, ended in [c for c in closing if final or c[1].get("t", 0.0) <= t_now]:
+                closing.remove((run, ended))
+                self._close_log(logger, run, ended)
+            if final:
+                with self._lock:
+                    runs = list(self._runs.values())
+                for run in runs:  # runs the loop never reported ended (it died or stopped)
+                    self._close_log(logger, run, {"reason": "shutdown", "summary": {}})
+                return
+            time.sleep(READ_PERIOD)
+
+    def _open_log(self, logger: RunLogger, run: _Run, request: tuple[dict, Future]) -> None:
+        attrs, future = request
+        try:
+            logger.open_run(run.run_id, run.log, attrs)
+        except Exception as exc:
+            future.set_exception(exc)
+        else:
+            future.set_result(run.log)
+
+    def _close_log(self, logger: RunLogger, run: _Run, ended: dict[str, Any]) -> None:
+        with self._lock:
+            figures = run.stats.summary()
+            duration = 0.0 if run.t_first is None else run.t_last - run.t_first
+        summary = jsonable(ended.get("summary") or {})
+        reason = str(ended.get("reason", "ended"))
+        attrs = {
+            "reason": reason,
+            "summary": json.dumps(summary),
+            "duration": duration,
+            "cycles": figures["cycles"],
+            "overruns": figures["overruns"],
+            **{f"{k}_{q}": v for k in ("late_us", "compute_us") for q, v in figures[k].items()},
+        }
+        try:
+            path = logger.close_run(run.run_id, attrs)
+        except Exception as exc:
+            _say(f"run {run.run_id}: closing its log {run.log} failed: {exc!r}")
+            path = run.log
+        run.result = {
+            "run_id": run.run_id,
+            "mode": run.mode,
+            "log": str(path),
+            "reason": reason,
+            "summary": summary,
+            "duration": duration,
+            "loop": figures,
+        }
+        with self._lock:
+            self._runs.pop(run.run_id, None)
+            if self._active is run:
+                self._active = None
+        run.done.set()
+
+    def _read_events(self) -> None:
+        """Drain the loop's events every READ_PERIOD: keep them, route run events."""
+        while not self._stop_threads.is_set():
+            for ev in self.loop.events():
+                self._on_event(jsonable(ev))
+            time.sleep(READ_PERIOD)
+
+    def _on_event(self, ev: dict[str, Any]) -> None:
+        # Stalls are frequent on a shared VM: they go to the run's log and the stall count,
+        # not to the daemon's output, the recent events or a waiting client.
+        stall = ev.get("code") == "stall"
+        if not stall and ev.get("severity") not in (None, "info"):
+            _say(f"{ev.get('severity')}: {ev.get('code')}: {ev.get('message', '')}")
+        with self._lock:
+            if stall:
+                self._stalls += 1
+            else:
+                self._events.append(ev)
+            run = self._runs.get(ev.get("run_id"))
+        if run is None:
+            return
+        self._log_requests.put(("event", run, ev))
+        if ev.get("code") == "run_ended":
+            self._log_requests.put(("close", run, ev))
+        elif run.wait and not stall:
+            run.messages.put(ev)
+
+    def _wait_state(self, condition: Callable[[np.void], bool], timeout: float) -> bool:
+        """Wait until the newest cycle record satisfies `condition`; False on timeout."""
+        deadline = time.monotonic() + timeout
+        while True:
+            with self._lock:
+                latest = self._latest
+            if condition(latest):
+                return True
+            if time.monotonic() > deadline or not self.loop.alive:
+                return False
+            time.sleep(READ_PERIOD / 2)
+
+    # ------------------------------------------------------------------- clients
+
+    def _accept(self) -> None:
+        while not self._stop_threads.is_set():
+            try:
+                sock, _ = self._listener.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return  # the listener was closed
+            threading.Thread(target=self._serve, args=(sock,), daemon=True).start()
+
+    def _serve(self, sock: socket.socket) -> None:
+        sock.settimeout(None)
+        pid, uid, _ = _PEERCRED.unpack(
+            sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _PEERCRED.size)
+        )
+        if uid != os.getuid():
+            sock.close()
+            return
+        session = _Session(Connection(sock), next(self._client_ids), pid)
+        with self._lock:
+            self._sessions.add(sock)
+        try:
+            while True:
+                try:
+                    msg = session.conn.recv()
+                except SrtkError as err:
+                    session.conn.send(error_reply(None, err))
+                    continue
+                session.conn.send(self._handle(session, msg))
+        except OSError:
+            pass
+        finally:
+            with self._lock:
+                self._sessions.discard(sock)
+            sock.close()
+
+    def _handle(self, session: _Session, msg: dict[str, Any]) -> dict[str, Any]:
+        session.rid = msg.get("id")
+        try:
+            cmd, args = msg.get("cmd"), msg.get("args", {})
+            if not isinstance(args, dict):
+                raise SrtkError("bad_request", "request args must be a JSON object")
+            if not session.greeted and cmd != "hello":
+                raise SrtkError("bad_request", "the first request must be hello")
+            handler = self._handlers.get(cmd) if isinstance(cmd, str) else None
+            if handler is None:
+                known = ", ".join(sorted(self._handlers))
+                raise SrtkError("bad_request", f"unknown command {cmd!r} (known: {known})")
+            return reply(session.rid, **handler(session, args))
+        except SrtkError as err:
+            return error_reply(session.rid, err)
+        except LoopProcessError as exc:
+            return error_reply(session.rid, SrtkError("internal", str(exc)))
+        except OSError:
+            raise
+        except Exception as exc:
+            _say(f"internal error handling {msg!r}:\n{traceback.format_exc()}")
+            return error_reply(session.rid, SrtkError("internal", f"internal error: {exc!r}"))
+
+    # ------------------------------------------------------------------ commands
+
+    def _cmd_hello(self, session: _Session, args: dict[str, Any]) -> dict[str, Any]:
+        version = args.get("version")
+        if version != PROTOCOL_VERSION:
+            raise SrtkError(
+                "version_mismatch",
+                f"the client speaks protocol version {version}, the daemon {PROTOCOL_VERSION}",
+            )
+        session.greeted = True
+        return {
+            "version": PROTOCOL_VERSION,
+            "srtk": __version__,
+            "pid": os.getpid(),
+            "backend": self.backend,
+            "socket": str(self.socket_path),
+        }
+
+    def _cmd_status(self, session: _Session, args: dict[str, Any]) -> dict[str, Any]:
+        with self._lock:
+            rec = self._latest
+            run = self._active.info() if self._active else None
+            events = list(self._events)[-STATUS_EVENTS:]
+            figures = {**self.stats.summary(), "stalls": self._stalls}
+        return {
+            "pid": os.getpid(),
+            "loop_pid": self.loop.pid,
+            "backend": self.backend,
+            "srtk": __version__,
+            "uptime_s": time.monotonic() - self.started,
+            **self._arm_state(rec, run),
+            "t": float(rec["t"]),
+            "calibrated": bool(rec["calibrated"]),
+            "q_deg": np.degrees(rec["q"]),
+            "x_m": rec["x"],
+            "tau": rec["tau"],
+            "faults": fault_names(int(rec["faults"])),
+            "events": events,
+            "loop": figures,
+            "realtime": self.realtime,
+            "run": run,
+        }
+
+    @staticmethod
+    def _arm_state(rec: np.void, run: dict[str, Any] | None) -> dict[str, Any]:
+        """power, brakes and the mode name of a cycle record."""
+        mode = MODE_NAMES.get(int(rec["mode"])) or (run["mode"] if run else "unregistered")
+        return {"power": bool(rec["power"]), "brakes": bool(rec["brakes"]), "mode": mode}
+
+    def _state_reply(self) -> dict[str, Any]:
+        with self._lock:
+            run = self._active.info() if self._active else None
+            return self._arm_state(self._latest, run)
+
+    def _cmd_power(self, session: _Session, args: dict[str, Any]) -> dict[str, Any]:
+        on = args.get("on")
+        if not isinstance(on, bool):
+            raise SrtkError("bad_request", f"power: 'on' must be true or false, not {on!r}")
+        self.loop.send(("power", on))
+        if not self._wait_state(lambda rec: bool(rec["power"]) == on, STATE_TIMEOUT):
+            raise SrtkError(
+                "fault", f"arm power did not switch {'on' if on else 'off'}: {self._last_fault()}"
+            )
+        return self._state_reply()
+
+    def _cmd_estop(self, session: _Session, args: dict[str, Any]) -> dict[str, Any]:
+        self.loop.send(("estop",))
+        if not self._wait_state(lambda rec: not rec["power"], STATE_TIMEOUT):
+            raise SrtkError("internal", "the loop did not cut arm power after the estop")
+        return self._state_reply()
+
+    def _cmd_stop(self, session: _Session, args: dict[str, Any]) -> dict[str, Any]:
+        with self._lock:
+            run = self._active
+        self.loop.send(("hold",))
+        if run is not None and not run.done.wait(STATE_TIMEOUT):
+            raise SrtkError("timeout", f"run {run.run_id} did not end after the stop")
+        stopped = None if run is None else {"id": run.run_id, "mode": run.mode, "log": str(run.log)}
+        return {"stopped": stopped, **self._state_reply()}
+
+    def _cmd_shutdown(self, session: _Session, args: dict[str, Any]) -> dict[str, Any]:
+        self._shutdown_requested = True
+        return {"pid": os.getpid()}
+
+    def _last_fault(self) -> str:
+        with self._lock:
+            faults = [ev for ev in self._events if ev.get("severity") == "fault"]
+        return faults[-1].get("message", faults[-1].get("code")) if faults else "no fault reported"
+
+    def _cmd_run(self, session: _Session, args: dict[str, Any]) -> dict[str, Any]:
+        mode, params = args.get("mode"), args.get("params") or {}
+        log, wait = args.get("log"), args.get("wait", True)
+        if not isinstance(mode, str) or not mode:
+            raise SrtkError("bad_request", "run: 'mode' must name an operating mode")
+        if not isinstance(params, dict) or not isinstance(wait, bool):
+            raise SrtkError("bad_request", "run: 'params' must be an object, 'wait' a boolean")
+        if log is not None and not (isinstance(log, str) and os.path.isabs(log)):
+            raise SrtkError("bad_request", f"run: 'log' must be an absolute path, not {log!r}")
+        with self._lock:
+            rec = self._latest
+        controller = _build_controller(mode, params, rec["q"].copy())
+        if controller.requires_calibration and not rec["calibrated"]:
+            raise SrtkError(
+                "not_calibrated",
+                f"the arm is not calibrated, so {mode} is refused: run srtk calibrate first "
+                "(only zero-g and calibration run before)",
+            )
+        if not rec["power"]:
+            raise SrtkError("power_off", "arm power is off: srtk power on")
+        with self._lock:
+            active = self._active
+            if active is not None and active.owner != session.client_id:
+                raise SrtkError(
+                    "busy",
+                    f"one client at a time may command motion: run {active.run_id} "
+                    f"({active.mode}) is running; srtk stop ends it",
+                )
+            run_id = next(self._run_ids)
+            path = Path(log) if log else _default_log_path(mode)
+            run = _Run(run_id, controller.mode, path, session.client_id, wait)
+            self._runs[run_id] = run
+            self._active = run
+        try:
+            future: Future = Future()
+            attrs = self._run_attrs(run, controller, args)
+            self._log_requests.put(("open", run, (attrs, future)))
+            future.result(timeout=STATE_TIMEOUT)
+        except Exception as exc:
+            with self._lock:
+                self._runs.pop(run_id, None)
+                if self._active is run:
+                    self._active = active
+            raise SrtkError("bad_request", f"run: cannot open the log: {exc}") from None
+        self._start_run(run, controller)
+        if not wait:
+            return {"run_id": run_id, "mode": run.mode, "log": str(path), "wait": False}
+        self._stream_run(session, run)
+        return run.result
+
+    def _start_run(self, run: _Run, controller: Controller) -> None:
+        """Send the controller and wait until the loop starts it; if it refuses (power cut or
+        a plug-in it cannot unpickle, in the meantime), close and remove the empty log."""
+        try:
+            self.loop.send(("controller", controller, run.run_id))
+            why = "the loop did not start it"
+        except Exception as exc:  # e.g. a plug-in controller that cannot be pickled
+            why = f"cannot send it to the loop: {exc!r}"
+        else:
+            if run.started.wait(STATE_TIMEOUT):
+                return
+            with self._lock:
+                refusals = [ev for ev in self._events if ev.get("code") == "refused"]
+            if refusals:
+                why = refusals[-1].get("message", why)
+        self._log_requests.put(("close", run, {"reason": "refused", "t": 0.0}))
+        run.done.wait(STATE_TIMEOUT)
+        with contextlib.suppress(FileNotFoundError):
+            run.log.unlink()
+        raise SrtkError("bad_request", f"run {run.mode}: {why}")
+
+    def _run_attrs(self, run: _Run, controller: Controller, args: dict[str, Any]) -> dict:
+        public = {k: v for k, v in vars(controller).items() if not k.startswith("_")}
+        return {
+            "mode": run.mode,
+            "command": str(args.get("command", "")),
+            "params": json.dumps(jsonable(args.get("params") or {})),
+            "gains": jsonable(public),  # the controller's settings, defaults included
+            "backend": self.backend,
+            "calibration": {"file": str(self.calibration) if self.calibration else None},
+            "rate_hz": self.rate_hz,
+            "realtime": json.dumps(self.realtime),
+        }
+
+    def _stream_run(self, session: _Session, run: _Run) -> None:
+        """Stream a run's events and progress to its client until it ends; hold if the
+        client goes away."""
+        try:
+            while not run.done.wait(PROGRESS_PERIOD):
+                if session.conn.peer_closed():
+                    raise PeerClosedError("client gone")
+                self._send_messages(session, run)
+                with self._lock:
+                    rec, info = self._latest, run.info()
+                session.send_event(
+                    "progress", run_id=run.run_id, mode=run.mode, t=info["t"],
+                    q_deg=np.degrees(rec["q"]), x_m=rec["x"],
+                )
+            self._send_messages(session, run)
+        except OSError:
+            with self._lock:
+                still_active = self._active is run
+            if still_active:
+                _say(f"client pid {session.peer_pid} left during run {run.run_id}: holding")
+                self.loop.send(("hold",))
+            raise
+
+    @staticmethod
+    def _send_messages(session: _Session, run: _Run) -> None:
+        while True:
+            try:
+                ev = run.messages.get_nowait()
+            except queue.Empty:
+                return
+            session.send_event("log", **ev)
+
+
+def _guarded(what: str, fn: Callable[..., Any], *args: Any) -> None:
+    """Call a logger method; a failure is reported, never fatal to the ring reader."""
+    try:
+        fn(*args)
+    except Exception as exc:
+        _say(f"run log: {what} failed: {exc!r}")
+
+
+def _controller_class(mode: str) -> type[Controller]:
+    if mode in CONTROLLERS:
+        return CONTROLLERS[mode]
+    if ":" not in mode:
+        known = ", ".join(sorted(CONTROLLERS))
+        raise SrtkError("bad_request", f"unknown mode {mode!r} (known: {known}, or module:Class)")
+    module, _, name = mode.partition(":")
+    try:
+        cls = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as exc:
+        raise SrtkError("bad_request", f"cannot load the controller {mode!r}: {exc}") from None
+    if not (isinstance(cls, type) and issubclass(cls, Controller)):
+        raise SrtkError("bad_request", f"{mode!r} is not a Controller subclass")
+    return cls
+
+
+def _build_controller(mode: str, params: dict[str, Any], q: np.ndarray) -> Controller:
+    cls = _controller_class(mode)
+    build = getattr(cls, "build", None)
+    try:
+        return build(params, q) if build else cls(**params)
+    except TypeError as exc:
+        raise SrtkError("bad_request", f"{mode}: bad parameters: {exc}") from None
+    except ValueError as exc:  # the controller's own message, which names its mode
+        raise SrtkError("bad_request", str(exc)) from None
+
+
+def _default_log_path(mode: str) -> Path:
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    stem = f"{stamp}-{re.sub(r'[^A-Za-z0-9_-]+', '_', mode)}"
+    path, n = paths.log_dir() / f"{stem}.h5", 1
+    while path.exists():
+        n += 1
+        path = path.with_name(f"{stem}-{n}.h5")
+    return path
+
+
+def run_daemon(backend: str = "sim", calibration: Path | None = None) -> int:
+    """Run a daemon in this process until it is stopped; return its exit code."""
+    try:
+        daemon = Daemon(backend=backend, calibration=calibration)
+    except SrtkError as err:
+        _say(err.message)
+        return err.exit_code
+    return daemon.run()
+
+
+__all__ = ["Daemon", "run_daemon"]
