@@ -7,7 +7,7 @@ setup(
         Extension(
             "srtk_cli._puma560",
             sources=["srtk_cli/_puma560.c"],
-            extra_compile_args=["-O2", "-std=c11"],
+            extra_compile_args=["-O3", "-std=c11", "-ffp-contract=off"],
         )
     ]
 )

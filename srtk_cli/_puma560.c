@@ -2,10 +2,12 @@
  * Compiled kernels of the PUMA 560 model (srtk_cli.puma560).
  *
  * Plain CPython C API and the buffer protocol; no numpy headers. The parameter table is not
- * repeated here: srtk_cli/puma560.py passes it once at import through setup(). Every kernel
+ * repeated here: srtk_cli/puma560.py passes it once at import through setup(), which checks it
+ * against the DH structure the kernels are specialised for (TWIST, HAS_A, HAS_D). Every kernel
  * takes C-contiguous float64 buffers holding one state or a batch of N states (the batch size
  * follows from the first argument's length), loops over the states in C, and writes into a
- * preallocated output buffer. Inputs must be finite and outputs come out finite, or the call
+ * preallocated output buffer; the cosines and sines of the angles are computed up front, a
+ * block of states at a time, by one vectorised loop. Inputs must be finite and outputs come out finite, or the call
  * raises ValueError naming the argument; the Python wrappers check shapes and dtypes.
  *
  * Conventions: standard DH (link i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)), 3x3 matrices
@@ -16,6 +18,7 @@
 
 #include <float.h>
 #include <math.h>
+#include <stdint.h>
 #include <string.h>
 
 #define NJ 6
@@ -23,7 +26,10 @@
 
 /* The model's parameters, copied in by setup(). */
 typedef struct {
-    double d[NJ], a[NJ], ca[NJ], sa[NJ];
+    double d[NJ], a[NJ];
+    double reach[NJ][3];  /* o_i - o_{i-1} in frame i: (a_i, d_i sin alpha_i, d_i cos alpha_i) */
+    double gravity_arm[NJ][3];  /* (mass of links i..6) p_i + m_i s_i, for gravity_torque */
+    double h[NJ][3], inertia_o[NJ][6];  /* m s and I + m (|s|^2 1 - s s^T): xx yy zz xy yz xz */
     double mass[NJ], cog[NJ][3], icog[NJ][3], armature[NJ];
     double viscous[NJ], coulomb_pos[NJ], coulomb_neg[NJ];  /* joint side: B G^2, Tc |G| */
     double qlo[NJ], qhi[NJ];
@@ -32,6 +38,28 @@ typedef struct {
 } Params;
 
 static Params P;
+
+/*
+ * The structure of the PUMA's DH table, fixed at compile time so that the kernels skip the
+ * terms it zeroes (setup() checks the table against it): alpha_i = TWIST[i] pi/2, and a_i,
+ * d_i are 0 unless HAS_A[i], HAS_D[i].
+ */
+static const int TWIST[NJ] = {1, 0, -1, 1, -1, 0};
+static const int HAS_A[NJ] = {0, 1, 1, 0, 0, 0};
+static const int HAS_D[NJ] = {1, 0, 1, 1, 0, 0};
+
+#if defined(__GNUC__) && !defined(__clang__)
+#define UNROLL _Pragma("GCC unroll 8")
+#elif defined(__clang__)
+#define UNROLL _Pragma("unroll")
+#else
+#define UNROLL
+#endif
+
+/* Cosines and sines of one state's joint angles. */
+typedef struct {
+    const double *c, *s;
+} Trig;
 
 /* Poses of the frames 0..NJ in the base frame. */
 typedef struct {
@@ -97,38 +125,124 @@ static inline double wrap(double x)
     return r - PI;
 }
 
+/* The bits of x, and the double of bits b. */
+static inline uint64_t bits(double x)
+{
+    uint64_t b;
+    memcpy(&b, &x, sizeof b);
+    return b;
+}
+
+static inline double from_bits(uint64_t b)
+{
+    double x;
+    memcpy(&x, &b, sizeof x);
+    return x;
+}
+
+/* Wider-vector clones of a hot loop, chosen at load time by the CPU (x86-64 Linux, GCC/clang). */
+#if defined(__x86_64__) && defined(__linux__) && defined(__has_attribute)
+#if __has_attribute(target_clones)
+#define VECTOR_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
+#endif
+#endif
+#ifndef VECTOR_CLONES
+#define VECTOR_CLONES
+#endif
+
+#define SINCOS_MAX 1e5  /* beyond this |x| the argument reduction below is not exact enough */
+
+/*
+ * s[k] = sin(x[k]), c[k] = cos(x[k]) for k < n, to within one ulp of libm. A branch-free loop
+ * the compiler vectorises: x = k pi/2 + r, |r| <= pi/4, with pi/2 in three parts (fdlibm's
+ * pio2_1, pio2_2, pio2_2t: k pio2_1 and k pio2_2 are exact for |k| < 2^20), fdlibm's kernel
+ * polynomials for sin r and cos r, and the quadrant k mod 4 (from the low bits of the rounded
+ * k) swapping them and flipping signs. Angles beyond SINCOS_MAX go to libm. The result is the
+ * same bit for bit in each clone (no FMA contraction: -ffp-contract=off).
+ */
+VECTOR_CLONES static void sincos_n(const double *restrict x, double *restrict s, double *restrict c, int n)
+{
+    for (int k = 0; k < n; k++) {
+        const double shift = 0x1.8p52;  /* adding it rounds to an integer, kept in the low bits */
+        double t = x[k] * 6.36619772367581382433e-01 + shift;
+        double fn = t - shift;
+        uint64_t quadrant = bits(t);
+        double r = x[k] - fn * 1.57079632673412561417e+00;
+        r -= fn * 6.07710050630396597660e-11;
+        r -= fn * 2.02226624879595063154e-21;
+        double z = r * r, w = z * z;
+        double sr = r + z * r * (-1.66666666666666324348e-01 + z * (8.33333333332248946124e-03
+                    + z * (-1.98412698298579493134e-04 + z * (2.75573137070700676789e-06
+                    + z * (-2.50507602534068634195e-08 + z * 1.58969099521155010221e-10)))));
+        double p = z * (4.16666666666666019037e-02 + z * (-1.38888888888741095749e-03
+                   + z * 2.48015872894767294178e-05)) + w * w * (-2.75573143513906633035e-07
+                   + z * (2.08757232129817482790e-09 + z * -1.13596475577881948265e-11));
+        double hz = 0.5 * z, u = 1.0 - hz;
+        double cr = u + (((1.0 - u) - hz) + z * p);
+        uint64_t swap = -(quadrant & 1), bs = bits(sr), bc = bits(cr);
+        s[k] = from_bits(((bs & ~swap) | (bc & swap)) ^ ((quadrant & 2) << 62));
+        c[k] = from_bits(((bc & ~swap) | (bs & swap)) ^ (((quadrant + 1) & 2) << 62));
+    }
+    for (int k = 0; k < n; k++)
+        if (!(fabs(x[k]) <= SINCOS_MAX)) {
+            s[k] = sin(x[k]);
+            c[k] = cos(x[k]);
+        }
+}
+
 /* ---------------------------------------------------------------- kinematics */
+
+/* Row (x, y, z) of R Rz(q) times Rx(alpha), alpha = twist pi/2: a swap and a sign flip. */
+static inline void twist_row(double x, double y, double z, int twist, double *restrict row)
+{
+    row[0] = x;
+    row[1] = twist > 0 ? z : (twist < 0 ? -z : y);
+    row[2] = twist > 0 ? -y : (twist < 0 ? y : z);
+}
 
 /*
  * Frames 0..n (n <= NJ) of the chain: T_i = T_{i-1} A_i(q_i), A_i = Rz(q) Tz(d) Tx(a) Rx(alpha).
- * Row by row, with (r0, r1, r2) a row of R_{i-1}: u = ct r0 + st r1, v = ct r1 - st r0 give the
- * row (u, ca v + sa r2, ca r2 - sa v) of R_i, and o_i = o_{i-1} + a u + d r2 (column-wise).
+ * Row by row, with (r0, r1, r2) a row of R_{i-1}, (u, v, r2) = (ct r0 + st r1, ct r1 - st r0,
+ * r2) is the row of R_{i-1} Rz(q_i), and o_i = o_{i-1} + a u + d r2 (column-wise).
  */
-static void chain(const double *restrict q, int n, Frames *restrict F)
+static void chain(const Trig *t, int n, Frames *restrict F)
 {
     static const double eye[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+    const double *ct = t->c, *st = t->s;
     memcpy(F->R[0], eye, sizeof eye);
-    F->o[0][0] = F->o[0][1] = F->o[0][2] = 0.0;
+    memset(F->o[0], 0, sizeof F->o[0]);
+    UNROLL
     for (int i = 0; i < n; i++) {
-        const double ct = cos(q[i]), st = sin(q[i]), ca = P.ca[i], sa = P.sa[i];
-        const double *Rp = F->R[i];
-        double *Rn = F->R[i + 1];
-        for (int r = 0; r < 3; r++) {
-            const double r0 = Rp[3 * r], r1 = Rp[3 * r + 1], r2 = Rp[3 * r + 2];
-            const double u = ct * r0 + st * r1, v = ct * r1 - st * r0;
-            Rn[3 * r] = u;
-            Rn[3 * r + 1] = ca * v + sa * r2;
-            Rn[3 * r + 2] = ca * r2 - sa * v;
-            F->o[i + 1][r] = F->o[i][r] + P.a[i] * u + P.d[i] * r2;
+        const double *Rp = F->R[i], *op = F->o[i], a = P.a[i], d = P.d[i];
+        double *Rn = F->R[i + 1], *on = F->o[i + 1];
+        const int tw = TWIST[i];
+        if (i == 0) {  /* R_0 = 1: the rows of Rz(q_1) */
+            twist_row(ct[0], -st[0], 0.0, tw, Rn);
+            twist_row(st[0], ct[0], 0.0, tw, Rn + 3);
+            twist_row(0.0, 0.0, 1.0, tw, Rn + 6);
+        } else {
+            for (int r = 0; r < 3; r++) {
+                const double r0 = Rp[3 * r], r1 = Rp[3 * r + 1], r2 = Rp[3 * r + 2];
+                twist_row(ct[i] * r0 + st[i] * r1, ct[i] * r1 - st[i] * r0, r2, tw, Rn + 3 * r);
+            }
         }
+        for (int r = 0; r < 3; r++)
+            on[r] = op[r];
+        if (HAS_A[i])
+            for (int r = 0; r < 3; r++)
+                on[r] += a * Rn[3 * r];
+        if (HAS_D[i])
+            for (int r = 0; r < 3; r++)
+                on[r] += d * Rp[3 * r + 2];
     }
 }
 
 /* Flange pose (4x4, row-major). */
-static const char *k_fkine(const double *const *in, double *T)
+static const char *k_fkine(const double *const *in, const Trig *t, double *T)
 {
+    (void)in;  /* q enters as its cosines and sines, t */
     Frames F;
-    chain(in[0], NJ, &F);
+    chain(t, NJ, &F);
     for (int r = 0; r < 3; r++) {
         for (int c = 0; c < 3; c++)
             T[4 * r + c] = F.R[NJ][3 * r + c];
@@ -140,15 +254,16 @@ static const char *k_fkine(const double *const *in, double *T)
 }
 
 /* Geometric Jacobian (6x6, row-major) of the flange in the base frame. */
-static const char *k_jacobian(const double *const *in, double *J)
+static const char *k_jacobian(const double *const *in, const Trig *t, double *J)
 {
+    (void)in;  /* q enters as its cosines and sines, t */
     Frames F;
-    chain(in[0], NJ, &F);
+    chain(t, NJ - 1, &F);  /* frame 6 only turns about z_5: o_6 = o_5 (a_6 = d_6 = 0) */
     for (int j = 0; j < NJ; j++) {
         double z[3], p[3], v[3];
         zaxis(F.R[j], z);
         for (int k = 0; k < 3; k++)
-            p[k] = F.o[NJ][k] - F.o[j][k];
+            p[k] = F.o[NJ - 1][k] - F.o[j][k];
         cross3(z, p, v);  /* J_v = z_{j} x (o_n - o_{j}) */
         for (int k = 0; k < 3; k++) {
             J[6 * k + j] = v[k];
@@ -160,80 +275,120 @@ static const char *k_jacobian(const double *const *in, double *J)
 
 /* ---------------------------------------------------------------- dynamics */
 
-/* Recursive Newton-Euler: tau = M qdd + C qd + G (armature included, no friction). */
-static void newton_euler(const Frames *restrict F, const double *qd, const double *qdd,
+/* w = R_i^T v, R_i = Rz(q_i) Rx(alpha_i): frame i-1 coordinates to frame i coordinates. */
+static inline void to_link(double c, double s, int twist, const double *v, double *restrict w)
+{
+    twist_row(c * v[0] + s * v[1], c * v[1] - s * v[0], v[2], twist, w);
+}
+
+/* w = R_i v: frame i coordinates to frame i-1 coordinates. */
+static inline void from_link(double c, double s, int twist, const double *v, double *restrict w)
+{
+    double y = twist > 0 ? -v[2] : (twist < 0 ? v[2] : v[1]);
+    double z = twist > 0 ? v[1] : (twist < 0 ? -v[1] : v[2]);
+    w[0] = c * v[0] - s * y;
+    w[1] = s * v[0] + c * y;
+    w[2] = z;
+}
+
+/* Component of v along joint i's axis, (0, sin alpha_i, cos alpha_i) in frame i. */
+static inline double along_axis(int i, const double *v)
+{
+    return TWIST[i] > 0 ? v[1] : (TWIST[i] < 0 ? -v[1] : v[2]);
+}
+
+/*
+ * Recursive Newton-Euler in link coordinates (Luh, Walker and Paul): tau = M qdd + C qd + G,
+ * armature included, no friction. Link i's frame has its origin o_i at p_i from o_{i-1} (P.reach)
+ * and its COG at s_i (P.cog); joint i turns about (0, sin alpha_i, cos alpha_i) of frame i.
+ */
+static void newton_euler(const Trig *t, const double *qd, const double *qdd,
                          double *restrict tau)
 {
-    double w[3] = {0, 0, 0}, wd[3] = {0, 0, 0};
-    double acc[3] = {0, 0, P.gravity};  /* the base accelerates up: gravity on every link */
-    double force[NJ][3], moment[NJ][3], arm[NJ][3], reach[NJ][3];
+    double w[3], wd[3], acc[3];  /* the base is still but accelerates up: gravity on every link */
+    double force[NJ][3], moment[NJ][3];
 
+    UNROLL
     for (int i = 0; i < NJ; i++) {
-        const double *R = F->R[i + 1];
-        double z[3], wz[3], t[3], u[3];
-        zaxis(F->R[i], z);
-        cross3(w, z, wz);
-        for (int k = 0; k < 3; k++) {
-            w[k] += qd[i] * z[k];
-            wd[k] += qdd[i] * z[k] + qd[i] * wz[k];
-            reach[i][k] = F->o[i + 1][k] - F->o[i][k];
+        const double c = t->c[i], s = t->s[i], *p = P.reach[i], *sc = P.cog[i], *I = P.icog[i];
+        const int tw = TWIST[i];
+        double u[3], v[3], e[3], f[3];
+        /* w_i = R^T (w + qd z), wd_i = R^T (wd + qdd z + qd w x z), a_i = R^T a + ... */
+        if (i == 0) {  /* the base is still: only z components */
+            twist_row(0.0, 0.0, qd[0], tw, w);
+            twist_row(0.0, 0.0, qdd[0], tw, wd);
+            twist_row(0.0, 0.0, P.gravity, tw, u);
+        } else {
+            u[0] = w[0];
+            u[1] = w[1];
+            u[2] = w[2] + qd[i];
+            v[0] = wd[0] + qd[i] * w[1];
+            v[1] = wd[1] - qd[i] * w[0];
+            v[2] = wd[2] + qdd[i];
+            to_link(c, s, tw, u, w);
+            to_link(c, s, tw, v, wd);
+            to_link(c, s, tw, acc, u);
         }
-        /* acceleration of origin i, then of the COG of link i */
-        cross3(w, reach[i], t);
-        cross3(w, t, u);
-        cross3(wd, reach[i], t);
+        /* acceleration of origin i, then of the COG: a + (wd x r + w x (w x r)) */
+        if (HAS_A[i] || HAS_D[i]) {  /* else o_i = o_{i-1} */
+            cross3(wd, p, e);
+            cross3(w, p, v);
+            cross3(w, v, f);
+            for (int k = 0; k < 3; k++)
+                acc[k] = u[k] + (e[k] + f[k]);
+        } else {
+            memcpy(acc, u, sizeof acc);
+        }
+        cross3(wd, sc, e);
+        cross3(w, sc, v);
+        cross3(w, v, f);
         for (int k = 0; k < 3; k++)
-            acc[k] += t[k] + u[k];
-        double ac[3];
-        rot(R, P.cog[i], arm[i]);
-        cross3(w, arm[i], t);
-        cross3(w, t, u);
-        cross3(wd, arm[i], t);
+            force[i][k] = P.mass[i] * (acc[k] + (e[k] + f[k]));
+        /* Euler's equation; the inertia is diagonal in link coordinates */
         for (int k = 0; k < 3; k++)
-            ac[k] = acc[k] + t[k] + u[k];
+            u[k] = I[k] * w[k];
+        cross3(w, u, v);
         for (int k = 0; k < 3; k++)
-            force[i][k] = P.mass[i] * ac[k];
-        /* Euler's equation in link coordinates, where the inertia is diagonal */
-        double wl[3], wdl[3], Iw[3], nl[3];
-        rot_t(R, w, wl);
-        rot_t(R, wd, wdl);
-        for (int k = 0; k < 3; k++)
-            Iw[k] = P.icog[i][k] * wl[k];
-        cross3(wl, Iw, nl);
-        for (int k = 0; k < 3; k++)
-            nl[k] += P.icog[i][k] * wdl[k];
-        rot(R, nl, moment[i]);
+            moment[i][k] = I[k] * wd[k] + v[k];
     }
 
-    double f[3] = {0, 0, 0}, n[3] = {0, 0, 0};
+    double f[3], n[3];  /* on link i from link i-1, frame i */
+    UNROLL
     for (int i = NJ - 1; i >= 0; i--) {
-        double c[3], t[3], u[3], z[3];
-        /* n_i = N_i + n_{i+1} + (c_i - o_{i-1}) x F_i + (o_i - o_{i-1}) x f_{i+1} */
-        for (int k = 0; k < 3; k++)
-            c[k] = reach[i][k] + arm[i][k];
-        cross3(c, force[i], t);
-        cross3(reach[i], f, u);
-        for (int k = 0; k < 3; k++) {
-            n[k] += moment[i][k] + t[k] + u[k];
-            f[k] += force[i][k];
+        double fr[3], nr[3], u[3], v[3];
+        /* f_i = R f_{i+1} + F_i, n_i = R n_{i+1} + p_i x f_i + s_i x F_i + N_i */
+        if (i < NJ - 1) {
+            from_link(t->c[i + 1], t->s[i + 1], TWIST[i + 1], f, fr);
+            from_link(t->c[i + 1], t->s[i + 1], TWIST[i + 1], n, nr);
+            for (int k = 0; k < 3; k++)
+                f[k] = fr[k] + force[i][k];
+        } else {
+            memcpy(f, force[i], sizeof f);
         }
-        zaxis(F->R[i], z);
-        tau[i] = dot3(n, z) + P.armature[i] * qdd[i];
+        cross3(P.cog[i], force[i], v);
+        for (int k = 0; k < 3; k++)
+            v[k] += moment[i][k];
+        if (HAS_A[i] || HAS_D[i]) {
+            cross3(P.reach[i], f, u);
+            for (int k = 0; k < 3; k++)
+                v[k] += u[k];
+        }
+        for (int k = 0; k < 3; k++)
+            n[k] = i < NJ - 1 ? nr[k] + v[k] : v[k];
+        tau[i] = along_axis(i, n) + P.armature[i] * qdd[i];
     }
 }
 
 static const double ZERO6[NJ] = {0, 0, 0, 0, 0, 0};
 
-static const char *k_rne(const double *const *in, double *tau)
+static const char *k_rne(const double *const *in, const Trig *t, double *tau)
 {
-    Frames F;
-    chain(in[0], NJ, &F);
-    newton_euler(&F, in[1], in[2], tau);
+    newton_euler(t, in[1], in[2], tau);
     return NULL;
 }
 
 /* COG of link i (0-based) in the base frame. */
-static void cog_point(const Frames *F, int i, double *c)
+static inline void cog_point(const Frames *F, int i, double *c)
 {
     rot(F->R[i + 1], P.cog[i], c);
     for (int k = 0; k < 3; k++)
@@ -241,88 +396,135 @@ static void cog_point(const Frames *F, int i, double *c)
 }
 
 /*
- * Gravity torque (paper eq. 4), the Newton-Euler recursion at qd = qdd = 0 in closed form:
- * tau_j = z_j . ((h_j - m_j o_j) x g ez), h_j and m_j the first moment and the mass of the
- * links j..6 that joint j carries.
+ * Gravity torque (paper eq. 4): the Newton-Euler recursion in link coordinates at qd = qdd = 0.
+ * Every origin then accelerates by g up (g_i = R_i^T g_{i-1}), so the force on links i..6 is
+ * (their mass) g_i and the moment about o_{i-1} is n_i = R_{i+1} n_{i+1} + u_i x g_i, u_i =
+ * (mass of links i..6) p_i + m_i s_i (P.gravity_arm, a constant).
  */
-static void gravity_torque(const Frames *restrict F, double *restrict tau)
+static void gravity_torque(const Trig *t, double *restrict tau)
 {
-    double h[3] = {0, 0, 0}, m = 0.0;
-    for (int j = NJ - 1; j >= 0; j--) {
-        double c[3], z[3];
-        cog_point(F, j, c);
+    double g[NJ][3], n[3] = {0, 0, 0};
+    const double g0[3] = {0, 0, P.gravity};
+    UNROLL
+    for (int i = 0; i < NJ; i++)
+        to_link(t->c[i], t->s[i], TWIST[i], i ? g[i - 1] : g0, g[i]);
+    UNROLL
+    for (int i = NJ - 1; i >= 0; i--) {
+        double nr[3], u[3];
+        if (i < NJ - 1)
+            from_link(t->c[i + 1], t->s[i + 1], TWIST[i + 1], n, nr);
+        else
+            memset(nr, 0, sizeof nr);
+        cross3(P.gravity_arm[i], g[i], u);
         for (int k = 0; k < 3; k++)
-            h[k] += P.mass[j] * c[k];
-        m += P.mass[j];
-        zaxis(F->R[j], z);
-        double ux = h[0] - m * F->o[j][0], uy = h[1] - m * F->o[j][1];
-        tau[j] = P.gravity * (z[0] * uy - z[1] * ux);
+            n[k] = nr[k] + u[k];
+        tau[i] = along_axis(i, n);
     }
 }
 
-static const char *k_gravity(const double *const *in, double *tau)
+static const char *k_gravity(const double *const *in, const Trig *t, double *tau)
 {
-    Frames F;
-    chain(in[0], NJ, &F);
-    gravity_torque(&F, tau);
+    (void)in;  /* q enters as its cosines and sines, t */
+    gravity_torque(t, tau);
     return NULL;
 }
 
-/*
- * Joint-space inertia by the composite-rigid-body algorithm in base coordinates, plus
- * diag(armature). Link k about the base origin: mass m, first moment h = m c, rotational
- * inertia I_o = R I R^T + m (|c|^2 1 - c c^T). Joint j's unit twist is S_j = (z_j, o_j x z_j);
- * the composite of links j..6 answers it with momentum L = I_o z + h x v, p = m v + z x h
- * (v = o_j x z_j), and M_ij = z_i . L + (o_i x z_i) . p for i <= j.
- */
-static void inertia_matrix(const Frames *restrict F, double *restrict M)
+/* Rotational inertia K (xx yy zz xy yz xz) of frame i in frame i-1 axes: R_i K R_i^T. */
+static inline void rotate_inertia(double c, double s, int twist, double *K)
 {
-    double m = 0.0, h[3] = {0, 0, 0}, Io[6] = {0, 0, 0, 0, 0, 0};  /* xx yy zz xy yz xz */
-    double z[NJ][3], v[NJ][3];
-    for (int j = 0; j < NJ; j++) {
-        zaxis(F->R[j], z[j]);
-        cross3(F->o[j], z[j], v[j]);
+    double xx = K[0], yy = K[1], zz = K[2], xy = K[3], yz = K[4], xz = K[5];
+    if (twist) {  /* Rx(+-pi/2): y and z swap, with a sign */
+        double t = yy;
+        yy = zz;
+        zz = t;
+        t = xy;
+        xy = -twist * xz;
+        xz = twist * t;
+        yz = -yz;
     }
-    for (int j = NJ - 1; j >= 0; j--) {
-        const double *R = F->R[j + 1], *I = P.icog[j], mk = P.mass[j];
-        double c[3];
-        cog_point(F, j, c);
-        double cc = dot3(c, c);
-        /* R diag(I) R^T, entry (a, b) = sum_k R_ak I_k R_bk */
-#define RIR(a, b) (R[3 * a] * I[0] * R[3 * b] + R[3 * a + 1] * I[1] * R[3 * b + 1] \
-                   + R[3 * a + 2] * I[2] * R[3 * b + 2])
-        Io[0] += RIR(0, 0) + mk * (cc - c[0] * c[0]);
-        Io[1] += RIR(1, 1) + mk * (cc - c[1] * c[1]);
-        Io[2] += RIR(2, 2) + mk * (cc - c[2] * c[2]);
-        Io[3] += RIR(0, 1) - mk * c[0] * c[1];
-        Io[4] += RIR(1, 2) - mk * c[1] * c[2];
-        Io[5] += RIR(0, 2) - mk * c[0] * c[2];
-#undef RIR
+    double cc = c * c, ss = s * s, cs = c * s;  /* then Rz(q) */
+    K[0] = cc * xx - 2.0 * cs * xy + ss * yy;
+    K[1] = ss * xx + 2.0 * cs * xy + cc * yy;
+    K[2] = zz;
+    K[3] = cs * (xx - yy) + (cc - ss) * xy;
+    K[4] = s * xz + c * yz;
+    K[5] = c * xz - s * yz;
+}
+
+/*
+ * Joint-space inertia by the composite-rigid-body algorithm in link coordinates, plus
+ * diag(armature). The composite of links i..6 about o_i in frame i: mass m, first moment h,
+ * rotational inertia K (link i's own, P.h and P.inertia_o, are constants). From frame i+1 it is
+ * moved to o_i (x -> x + r, r = P.reach[i+1]: h += m r, K += 2 (r.h) 1 - r h^T - h r^T
+ * + m (|r|^2 1 - r r^T)) and rotated by R_{i+1}. Turning about joint i's axis k through
+ * o_{i-1} at unit rate, o_i moves at v = k x r_i and the composite's momentum about o_{i-1} is
+ * (L + r_i x p, p) with L = K k + h x v, p = m v + k x h; carried down the chain (rotated by
+ * R_j, moved by r_j), its component along joint j's axis is M_ji.
+ */
+static void inertia_matrix(const Trig *t, double *restrict M)
+{
+    double m = 0.0, h[3] = {0, 0, 0}, K[6] = {0, 0, 0, 0, 0, 0};
+    UNROLL
+    for (int i = NJ - 1; i >= 0; i--) {
+        if (i < NJ - 1) {  /* the composite of links i+1..6 into frame i */
+            const double *r = P.reach[i + 1];
+            if (HAS_A[i + 1] || HAS_D[i + 1]) {
+                double rh = dot3(r, h), rr = dot3(r, r);
+                K[0] += 2.0 * (rh - r[0] * h[0]) + m * (rr - r[0] * r[0]);
+                K[1] += 2.0 * (rh - r[1] * h[1]) + m * (rr - r[1] * r[1]);
+                K[2] += 2.0 * (rh - r[2] * h[2]) + m * (rr - r[2] * r[2]);
+                K[3] -= r[0] * h[1] + h[0] * r[1] + m * r[0] * r[1];
+                K[4] -= r[1] * h[2] + h[1] * r[2] + m * r[1] * r[2];
+                K[5] -= r[0] * h[2] + h[0] * r[2] + m * r[0] * r[2];
+                for (int k = 0; k < 3; k++)
+                    h[k] += m * r[k];
+            }
+            double hr[3];
+            from_link(t->c[i + 1], t->s[i + 1], TWIST[i + 1], h, hr);
+            memcpy(h, hr, sizeof h);
+            rotate_inertia(t->c[i + 1], t->s[i + 1], TWIST[i + 1], K);
+        }
+        m += P.mass[i];
         for (int k = 0; k < 3; k++)
-            h[k] += mk * c[k];
-        m += mk;
-        const double *w = z[j];
-        double L[3], p[3], t[3];
-        L[0] = Io[0] * w[0] + Io[3] * w[1] + Io[5] * w[2];
-        L[1] = Io[3] * w[0] + Io[1] * w[1] + Io[4] * w[2];
-        L[2] = Io[5] * w[0] + Io[4] * w[1] + Io[2] * w[2];
-        cross3(h, v[j], t);
-        for (int k = 0; k < 3; k++)
-            L[k] += t[k];
-        cross3(w, h, t);
-        for (int k = 0; k < 3; k++)
-            p[k] = m * v[j][k] + t[k];
-        for (int i = 0; i <= j; i++)
-            M[NJ * i + j] = M[NJ * j + i] = dot3(z[i], L) + dot3(v[i], p);
-        M[NJ * j + j] += P.armature[j];
+            h[k] += P.h[i][k];
+        for (int k = 0; k < 6; k++)
+            K[k] += P.inertia_o[i][k];
+
+        /* unit rotation about joint i's axis k = (0, ky, kz) */
+        const double ky = TWIST[i] ? TWIST[i] : 0.0, kz = TWIST[i] ? 0.0 : 1.0;
+        const double *r = P.reach[i];
+        double v[3] = {ky * r[2] - kz * r[1], kz * r[0], -ky * r[0]};
+        double L[3], p[3], u[3];
+        cross3(h, v, u);
+        L[0] = K[3] * ky + K[5] * kz + u[0];
+        L[1] = K[1] * ky + K[4] * kz + u[1];
+        L[2] = K[4] * ky + K[2] * kz + u[2];
+        p[0] = m * v[0] + ky * h[2] - kz * h[1];
+        p[1] = m * v[1] + kz * h[0];
+        p[2] = m * v[2] - ky * h[0];
+        for (int j = i; j >= 0; j--) {
+            if (j < i) {  /* about o_j: into frame j */
+                double Lr[3], pr[3];
+                from_link(t->c[j + 1], t->s[j + 1], TWIST[j + 1], L, Lr);
+                from_link(t->c[j + 1], t->s[j + 1], TWIST[j + 1], p, pr);
+                memcpy(L, Lr, sizeof L);
+                memcpy(p, pr, sizeof p);
+            }
+            if (HAS_A[j] || HAS_D[j]) {  /* about o_{j-1} */
+                cross3(P.reach[j], p, u);
+                for (int k = 0; k < 3; k++)
+                    L[k] += u[k];
+            }
+            M[NJ * j + i] = M[NJ * i + j] = along_axis(j, L);
+        }
+        M[NJ * i + i] += P.armature[i];
     }
 }
 
-static const char *k_inertia(const double *const *in, double *M)
+static const char *k_inertia(const double *const *in, const Trig *t, double *M)
 {
-    Frames F;
-    chain(in[0], NJ, &F);
-    inertia_matrix(&F, M);
+    (void)in;  /* q enters as its cosines and sines, t */
+    inertia_matrix(t, M);
     return NULL;
 }
 
@@ -333,12 +535,12 @@ static const char *k_inertia(const double *const *in, double *M)
  * bilinear form whose diagonal is Jw^T (I_w dJw qd + w x I_w w), using
  * dJw(a) b - dJw(b) a = (Jw a) x (Jw b). Rotor gyroscopic terms are neglected.
  */
-static const char *k_coriolis(const double *const *in, double *C)
+static const char *k_coriolis(const double *const *in, const Trig *t, double *C)
 {
     const double *qd = in[1];
     Frames F;
     double w[NJ + 1][3], vo[NJ + 1][3], zd[NJ][3];
-    chain(in[0], NJ, &F);
+    chain(t, NJ, &F);
     memset(w[0], 0, sizeof w[0]);
     memset(vo[0], 0, sizeof vo[0]);
     for (int i = 0; i < NJ; i++) {
@@ -408,8 +610,9 @@ static void friction_torque(const double *qd, double *tau)
     }
 }
 
-static const char *k_friction(const double *const *in, double *tau)
+static const char *k_friction(const double *const *in, const Trig *t, double *tau)
 {
+    (void)t;  /* no angles */
     friction_torque(in[0], tau);
     return NULL;
 }
@@ -448,14 +651,12 @@ static int cholesky_solve(double *M, double *b)
 }
 
 /* Forward dynamics (paper eq. 32 plus friction): qdd = M^-1 (tau + friction - C qd - G). */
-static const char *k_accel(const double *const *in, double *qdd)
+static const char *k_accel(const double *const *in, const Trig *t, double *qdd)
 {
     const double *qd = in[1], *tau = in[2];
-    Frames F;
     double M[NJ * NJ], h[NJ], fr[NJ];
-    chain(in[0], NJ, &F);
-    inertia_matrix(&F, M);
-    newton_euler(&F, qd, ZERO6, h);
+    inertia_matrix(t, M);
+    newton_euler(t, qd, ZERO6, h);
     friction_torque(qd, fr);
     for (int i = 0; i < NJ; i++)
         qdd[i] = tau[i] + fr[i] - h[i];
@@ -494,8 +695,9 @@ static int is_homogeneous(const double *T)
  * reach. Assumes the PUMA structure: a1 = d2 = 0 and a spherical wrist (a4 = a5 = a6 = d5 =
  * d6 = 0, alpha4 = +pi/2, alpha5 = -pi/2, alpha6 = 0); the lengths come from the table.
  */
-static const char *k_ikine(const double *const *in, double *out)
+static const char *k_ikine(const double *const *in, const Trig *t, double *out)
 {
+    (void)t;  /* a pose, no angles */
     const double *T = in[0];
     const double a2 = P.a[1], a3 = P.a[2], d3 = P.d[2], d4 = P.d[3];
     const double px = T[3], py = T[7], pz = T[11] - P.d[0];
@@ -524,9 +726,10 @@ static const char *k_ikine(const double *const *in, double *out)
             double c2 = cos(q2), s2 = sin(q2);
             double q3 = atan2(a3, d4) - atan2(c2 * v + s2 * pz - a2, c2 * pz - s2 * v);
             /* wrist rotation W = R03^T R = Rz(q4) Ry(-q5) Rz(q6): ZYZ Euler angles */
-            double q[3] = {q1, q2, q3}, W[9];
+            double q[3] = {q1, q2, q3}, c[3], s[3], W[9];
             Frames F;
-            chain(q, 3, &F);
+            sincos_n(q, s, c, 3);
+            chain(&(Trig){c, s}, 3, &F);
             for (int row = 0; row < 3; row++)
                 for (int col = 0; col < 3; col++)
                     W[3 * row + col] = F.R[3][row] * T[col] + F.R[3][3 + row] * T[4 + col]
@@ -619,15 +822,20 @@ static int get_buffer(PyObject *obj, Py_buffer *view, int writable, const char *
     return 0;
 }
 
-static int all_finite(const double *x, Py_ssize_t n)
+/*
+ * Are the n values of x all finite? An exponent of all ones (inf, NaN) carries into the sign
+ * bit when one is added to it: a loop of 64-bit integer operations that vectorises.
+ */
+VECTOR_CLONES static int all_finite(const double *x, Py_ssize_t n)
 {
+    const uint64_t exponent = 0x7ffULL << 52, one = 1ULL << 52;
+    uint64_t bad = 0;
     for (Py_ssize_t k = 0; k < n; k++)
-        if (!isfinite(x[k]))
-            return 0;
-    return 1;
+        bad |= (bits(x[k]) & exponent) + one;
+    return !(bad >> 63);
 }
 
-typedef const char *(*kernel_t)(const double *const *in, double *out);
+typedef const char *(*kernel_t)(const double *const *in, const Trig *t, double *out);
 
 typedef struct {
     const char *func;    /* Python-level name, for messages */
@@ -636,6 +844,7 @@ typedef struct {
     Py_ssize_t in_size;  /* doubles per state of every input */
     Py_ssize_t out_size; /* doubles per state of the output */
     int finite_out;      /* the output must be finite */
+    int angles;          /* the first input is joint angles: hand the kernel their cos and sin */
     kernel_t kernel;
 } Spec;
 
@@ -645,6 +854,8 @@ static void release(Py_buffer *v, int n)
     for (int k = 0; k < n; k++)
         PyBuffer_Release(&v[k]);
 }
+
+#define BLOCK 64  /* states per block of precomputed cosines and sines */
 
 /* Run spec's kernel over the states of args (inputs..., output). */
 static PyObject *run(const Spec *s, PyObject *const *args, Py_ssize_t nargs)
@@ -688,11 +899,18 @@ static PyObject *run(const Spec *s, PyObject *const *args, Py_ssize_t nargs)
         }
     }
     double *out = (double *)v[s->nin].buf;
-    for (Py_ssize_t i = 0; i < n && err == NULL; i++) {
-        const double *in[3];
-        for (int k = 0; k < s->nin; k++)
-            in[k] = (const double *)v[k].buf + i * s->in_size;
-        err = s->kernel(in, out + i * s->out_size);
+    double c[BLOCK * NJ], sn[BLOCK * NJ];
+    for (Py_ssize_t i0 = 0; i0 < n && err == NULL; i0 += BLOCK) {
+        Py_ssize_t m = n - i0 < BLOCK ? n - i0 : BLOCK;
+        if (s->angles)  /* one vectorised pass over the block's angles */
+            sincos_n((const double *)v[0].buf + i0 * NJ, sn, c, (int)(m * NJ));
+        for (Py_ssize_t i = i0; i < i0 + m && err == NULL; i++) {
+            const double *in[3];
+            for (int k = 0; k < s->nin; k++)
+                in[k] = (const double *)v[k].buf + i * s->in_size;
+            const Trig t = {c + (i - i0) * NJ, sn + (i - i0) * NJ};
+            err = s->kernel(in, &t, out + i * s->out_size);
+        }
     }
     if (err == NULL && s->finite_out && !all_finite(out, n * s->out_size))
         err = "the result overflowed (inputs too large in magnitude)";
@@ -704,23 +922,23 @@ static PyObject *run(const Spec *s, PyObject *const *args, Py_ssize_t nargs)
     Py_RETURN_NONE;
 }
 
-#define DEFINE(fn, nin_, n0, n1, n2, insz, outsz, fin)                                       \
-    static const Spec spec_##fn = {#fn, nin_, {n0, n1, n2}, insz, outsz, fin, k_##fn};      \
+#define DEFINE(fn, nin_, n0, n1, n2, insz, outsz, fin, ang)                                  \
+    static const Spec spec_##fn = {#fn, nin_, {n0, n1, n2}, insz, outsz, fin, ang, k_##fn}; \
     static PyObject *py_##fn(PyObject *self, PyObject *const *args, Py_ssize_t nargs)      \
     {                                                                                      \
         (void)self;                                                                        \
         return run(&spec_##fn, args, nargs);                                               \
     }
 
-DEFINE(fkine, 1, "q", NULL, NULL, NJ, 16, 1)
-DEFINE(jacobian, 1, "q", NULL, NULL, NJ, NJ * NJ, 1)
-DEFINE(gravity, 1, "q", NULL, NULL, NJ, NJ, 1)
-DEFINE(inertia, 1, "q", NULL, NULL, NJ, NJ * NJ, 1)
-DEFINE(rne, 3, "q", "qd", "qdd", NJ, NJ, 1)
-DEFINE(coriolis, 2, "q", "qd", NULL, NJ, NJ * NJ, 1)
-DEFINE(friction, 1, "qd", NULL, NULL, NJ, NJ, 1)
-DEFINE(accel, 3, "q", "qd", "tau", NJ, NJ, 1)
-DEFINE(ikine, 1, "T", NULL, NULL, 16, 8 * NJ, 0)
+DEFINE(fkine, 1, "q", NULL, NULL, NJ, 16, 1, 1)
+DEFINE(jacobian, 1, "q", NULL, NULL, NJ, NJ * NJ, 1, 1)
+DEFINE(gravity, 1, "q", NULL, NULL, NJ, NJ, 1, 1)
+DEFINE(inertia, 1, "q", NULL, NULL, NJ, NJ * NJ, 1, 1)
+DEFINE(rne, 3, "q", "qd", "qdd", NJ, NJ, 1, 1)
+DEFINE(coriolis, 2, "q", "qd", NULL, NJ, NJ * NJ, 1, 1)
+DEFINE(friction, 1, "qd", NULL, NULL, NJ, NJ, 1, 0)
+DEFINE(accel, 3, "q", "qd", "tau", NJ, NJ, 1, 1)
+DEFINE(ikine, 1, "T", NULL, NULL, 16, 8 * NJ, 0, 0)
 
 /*
  * nearest(T, q_present, out) -> status: eq. 16, the solution within the joint limits with the
@@ -767,7 +985,7 @@ static PyObject *py_nearest(PyObject *self, PyObject *const *args, Py_ssize_t na
     const double *in[1] = {(const double *)v[0].buf};
     const double *qp = (const double *)v[1].buf;
     double *out = (double *)v[2].buf;
-    const char *err = k_ikine(in, sols);
+    const char *err = k_ikine(in, NULL, sols);
     long long status = -1;
     double best = INFINITY;
     for (int s = 0; s < 8 && err == NULL; s++) {
@@ -832,19 +1050,41 @@ static PyObject *py_setup(PyObject *self, PyObject *args)
     for (int i = 0; i < NJ; i++) {
         P.d[i] = x[0][i];
         P.a[i] = x[1][i];
-        P.ca[i] = cos(x[2][i]);
-        P.sa[i] = sin(x[2][i]);
+        P.reach[i][0] = x[1][i];
+        P.reach[i][1] = TWIST[i] * x[0][i];
+        P.reach[i][2] = TWIST[i] ? 0.0 : x[0][i];
+        if (fabs(x[2][i] - TWIST[i] * (PI / 2)) > 1e-12 || (!HAS_A[i] && x[1][i] != 0.0)
+            || (!HAS_D[i] && x[0][i] != 0.0)) {
+            release(v, 11);
+            PyErr_Format(PyExc_ValueError, "setup: joint %d breaks the PUMA's DH structure "
+                         "(alpha, or a zero a or d)", i + 1);
+            return NULL;
+        }
         P.mass[i] = x[3][i];
         for (int k = 0; k < 3; k++) {
             P.cog[i][k] = x[4][3 * i + k];
             P.icog[i][k] = x[5][3 * i + k];
         }
         P.armature[i] = x[6][i];
+        const double *sc = P.cog[i], *I = P.icog[i], mi = P.mass[i], ss = dot3(sc, sc);
+        for (int k = 0; k < 3; k++) {
+            P.h[i][k] = mi * sc[k];
+            P.inertia_o[i][k] = I[k] + mi * (ss - sc[k] * sc[k]);
+        }
+        P.inertia_o[i][3] = -mi * sc[0] * sc[1];
+        P.inertia_o[i][4] = -mi * sc[1] * sc[2];
+        P.inertia_o[i][5] = -mi * sc[0] * sc[2];
         P.viscous[i] = x[7][i];
         P.coulomb_pos[i] = x[8][i];
         P.coulomb_neg[i] = x[9][i];
         P.qlo[i] = x[10][i];
         P.qhi[i] = x[10][NJ + i];
+    }
+    double tail = 0.0;  /* mass of links i..6 */
+    for (int i = NJ - 1; i >= 0; i--) {
+        tail += P.mass[i];
+        for (int k = 0; k < 3; k++)
+            P.gravity_arm[i][k] = tail * P.reach[i][k] + P.h[i][k];
     }
     P.gravity = g;
     P.ready = 1;
