@@ -8,6 +8,7 @@ returns an immutable `ArmConstants`; the functions below are pure.
 
 from __future__ import annotations
 
+import sys
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +18,18 @@ import numpy as np
 
 from srtk_cli.puma560 import GEAR
 
-DEFAULT_PATH = Path(__file__).resolve().parent.parent / "calibration" / "puma560-sim.toml"
+DEFAULT_FILE = "puma560-sim.toml"
+
+
+def _default_path() -> Path:
+    """The simulated arm's file: in the checkout's `calibration/` (an editable install), else
+    where `pip install` puts the project's data files, `<prefix>/share/srtk/calibration/`."""
+    checkout = Path(__file__).resolve().parent.parent / "calibration" / DEFAULT_FILE
+    installed = Path(sys.prefix) / "share" / "srtk" / "calibration" / DEFAULT_FILE
+    return checkout if checkout.exists() or not installed.exists() else installed
+
+
+DEFAULT_PATH = _default_path()
 
 
 class CalibrationFileError(ValueError):
