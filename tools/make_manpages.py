@@ -40,7 +40,9 @@ def _paragraphs(text: str) -> str:
 def _options(cmd: click.Command, ctx: click.Context) -> list[str]:
     lines: list[str] = []
     for param in cmd.get_params(ctx):
-        record = param.get_help_record(ctx)
+        # Arguments are in the synopsis; only options get a paragraph (click 8.5 also gives
+        # arguments a help record, click 8.4 does not).
+        record = param.get_help_record(ctx) if isinstance(param, click.Option) else None
         if record is None:
             continue
         names, help_text = record
