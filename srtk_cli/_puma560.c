@@ -7,8 +7,10 @@
  * takes C-contiguous float64 buffers holding one state or a batch of N states (the batch size
  * follows from the first argument's length), loops over the states in C, and writes into a
  * preallocated output buffer; the cosines and sines of the angles are computed up front, a
- * block of states at a time, by one vectorised loop. Inputs must be finite and outputs come out finite, or the call
- * raises ValueError naming the argument; the Python wrappers check shapes and dtypes.
+ * block of states at a time, by one vectorised loop; the inertia and inverse-dynamics kernels
+ * run a group of states at a time in the lanes of vector instructions (LANES). Inputs must be
+ * finite and outputs come out finite, or the call raises ValueError naming the argument; the
+ * Python wrappers check shapes and dtypes.
  *
  * Conventions: standard DH (link i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)), 3x3 matrices
  * row-major, frame 0 = base, frame i = DH frame i; joint i+1 turns about z of frame i.
@@ -54,6 +56,25 @@ static const int HAS_D[NJ] = {1, 0, 1, 1, 0, 0};
 #define UNROLL _Pragma("unroll")
 #else
 #define UNROLL
+#endif
+
+/*
+ * States per lane group. A kernel in lane form (LANE_FORM) is written for one state whose
+ * values sit ls doubles apart: ls = 1 for one state's arrays as they come (accel), ls = LANES
+ * for a group of up to LANES states in structure-of-arrays form, value k of state l at
+ * x[k LANES + l]. A lanes_ function runs it over a group by a loop over the lanes; inlined
+ * there with all its inner loops unrolled (UNROLL), it is straight-line code, which the
+ * compiler vectorises across the lanes: LANES (AVX-512) or LANES / 2 (AVX2) states a vector
+ * instruction. A single call is a group of one, run by the loop's scalar remainder. Without
+ * FMA contraction every lane does the same IEEE operations in the same order, so a state's
+ * result does not depend on its group or on the clone.
+ */
+#define LANES 8
+
+#if defined(__GNUC__)
+#define LANE_FORM static inline __attribute__((always_inline))
+#else
+#define LANE_FORM static inline
 #endif
 
 /* Cosines and sines of one state's joint angles. */
@@ -291,6 +312,17 @@ static inline void from_link(double c, double s, int twist, const double *v, dou
     w[2] = z;
 }
 
+/*
+ * P.reach[i] with the components the DH structure zeroes as constant zeros, for the compiler to
+ * fold: (a_i, d_i sin alpha_i, d_i cos alpha_i), alpha_i = 0 or +-pi/2.
+ */
+static inline void reach(int i, double *restrict r)
+{
+    r[0] = HAS_A[i] ? P.reach[i][0] : 0.0;
+    r[1] = HAS_D[i] && TWIST[i] ? P.reach[i][1] : 0.0;
+    r[2] = HAS_D[i] && !TWIST[i] ? P.reach[i][2] : 0.0;
+}
+
 /* Component of v along joint i's axis, (0, sin alpha_i, cos alpha_i) in frame i. */
 static inline double along_axis(int i, const double *v)
 {
@@ -302,29 +334,33 @@ static inline double along_axis(int i, const double *v)
  * armature included, no friction. Link i's frame has its origin o_i at p_i from o_{i-1} (P.reach)
  * and its COG at s_i (P.cog); joint i turns about (0, sin alpha_i, cos alpha_i) of frame i.
  */
-static void newton_euler(const Trig *t, const double *qd, const double *qdd,
-                         double *restrict tau)
+LANE_FORM void newton_euler(const double *restrict ct, const double *restrict st,
+                            const double *restrict qd, const double *restrict qdd, int ls,
+                            double *restrict tau)
 {
     double w[3], wd[3], acc[3];  /* the base is still but accelerates up: gravity on every link */
     double force[NJ][3], moment[NJ][3];
 
     UNROLL
     for (int i = 0; i < NJ; i++) {
-        const double c = t->c[i], s = t->s[i], *p = P.reach[i], *sc = P.cog[i], *I = P.icog[i];
+        const double c = ct[i * ls], s = st[i * ls], qdi = qd[i * ls], qddi = qdd[i * ls];
+        const double *sc = P.cog[i], *I = P.icog[i];
+        double p[3];
+        reach(i, p);
         const int tw = TWIST[i];
         double u[3], v[3], e[3], f[3];
         /* w_i = R^T (w + qd z), wd_i = R^T (wd + qdd z + qd w x z), a_i = R^T a + ... */
         if (i == 0) {  /* the base is still: only z components */
-            twist_row(0.0, 0.0, qd[0], tw, w);
-            twist_row(0.0, 0.0, qdd[0], tw, wd);
+            twist_row(0.0, 0.0, qdi, tw, w);
+            twist_row(0.0, 0.0, qddi, tw, wd);
             twist_row(0.0, 0.0, P.gravity, tw, u);
         } else {
             u[0] = w[0];
             u[1] = w[1];
-            u[2] = w[2] + qd[i];
-            v[0] = wd[0] + qd[i] * w[1];
-            v[1] = wd[1] - qd[i] * w[0];
-            v[2] = wd[2] + qdd[i];
+            u[2] = w[2] + qdi;
+            v[0] = wd[0] + qdi * w[1];
+            v[1] = wd[1] - qdi * w[0];
+            v[2] = wd[2] + qddi;
             to_link(c, s, tw, u, w);
             to_link(c, s, tw, v, wd);
             to_link(c, s, tw, acc, u);
@@ -334,6 +370,7 @@ static void newton_euler(const Trig *t, const double *qd, const double *qdd,
             cross3(wd, p, e);
             cross3(w, p, v);
             cross3(w, v, f);
+            UNROLL
             for (int k = 0; k < 3; k++)
                 acc[k] = u[k] + (e[k] + f[k]);
         } else {
@@ -342,12 +379,15 @@ static void newton_euler(const Trig *t, const double *qd, const double *qdd,
         cross3(wd, sc, e);
         cross3(w, sc, v);
         cross3(w, v, f);
+        UNROLL
         for (int k = 0; k < 3; k++)
             force[i][k] = P.mass[i] * (acc[k] + (e[k] + f[k]));
         /* Euler's equation; the inertia is diagonal in link coordinates */
+        UNROLL
         for (int k = 0; k < 3; k++)
             u[k] = I[k] * w[k];
         cross3(w, u, v);
+        UNROLL
         for (int k = 0; k < 3; k++)
             moment[i][k] = I[k] * wd[k] + v[k];
     }
@@ -358,33 +398,41 @@ static void newton_euler(const Trig *t, const double *qd, const double *qdd,
         double fr[3], nr[3], u[3], v[3];
         /* f_i = R f_{i+1} + F_i, n_i = R n_{i+1} + p_i x f_i + s_i x F_i + N_i */
         if (i < NJ - 1) {
-            from_link(t->c[i + 1], t->s[i + 1], TWIST[i + 1], f, fr);
-            from_link(t->c[i + 1], t->s[i + 1], TWIST[i + 1], n, nr);
+            from_link(ct[(i + 1) * ls], st[(i + 1) * ls], TWIST[i + 1], f, fr);
+            from_link(ct[(i + 1) * ls], st[(i + 1) * ls], TWIST[i + 1], n, nr);
+            UNROLL
             for (int k = 0; k < 3; k++)
                 f[k] = fr[k] + force[i][k];
         } else {
             memcpy(f, force[i], sizeof f);
         }
         cross3(P.cog[i], force[i], v);
+        UNROLL
         for (int k = 0; k < 3; k++)
             v[k] += moment[i][k];
         if (HAS_A[i] || HAS_D[i]) {
-            cross3(P.reach[i], f, u);
+            double p[3];
+            reach(i, p);
+            cross3(p, f, u);
+            UNROLL
             for (int k = 0; k < 3; k++)
                 v[k] += u[k];
         }
+        UNROLL
         for (int k = 0; k < 3; k++)
             n[k] = i < NJ - 1 ? nr[k] + v[k] : v[k];
-        tau[i] = along_axis(i, n) + P.armature[i] * qdd[i];
+        tau[i * ls] = along_axis(i, n) + P.armature[i] * qdd[i * ls];
     }
 }
 
 static const double ZERO6[NJ] = {0, 0, 0, 0, 0, 0};
 
-static const char *k_rne(const double *const *in, const Trig *t, double *tau)
+VECTOR_CLONES static void lanes_rne(const double *restrict x, const double *restrict c,
+                                   const double *restrict s, double *restrict tau, int m)
 {
-    newton_euler(t, in[1], in[2], tau);
-    return NULL;
+    const double *qd = x, *qdd = x + NJ * LANES;
+    for (int l = 0; l < m; l++)
+        newton_euler(c + l, s + l, qd + l, qdd + l, LANES, tau + l);
 }
 
 /* COG of link i (0-based) in the base frame. */
@@ -461,13 +509,15 @@ static inline void rotate_inertia(double c, double s, int twist, double *K)
  * (L + r_i x p, p) with L = K k + h x v, p = m v + k x h; carried down the chain (rotated by
  * R_j, moved by r_j), its component along joint j's axis is M_ji.
  */
-static void inertia_matrix(const Trig *t, double *restrict M)
+LANE_FORM void inertia_matrix(const double *restrict ct, const double *restrict st, int ls,
+                              double *restrict M)
 {
     double m = 0.0, h[3] = {0, 0, 0}, K[6] = {0, 0, 0, 0, 0, 0};
     UNROLL
     for (int i = NJ - 1; i >= 0; i--) {
         if (i < NJ - 1) {  /* the composite of links i+1..6 into frame i */
-            const double *r = P.reach[i + 1];
+            double r[3];
+            reach(i + 1, r);
             if (HAS_A[i + 1] || HAS_D[i + 1]) {
                 double rh = dot3(r, h), rr = dot3(r, r);
                 K[0] += 2.0 * (rh - r[0] * h[0]) + m * (rr - r[0] * r[0]);
@@ -476,23 +526,27 @@ static void inertia_matrix(const Trig *t, double *restrict M)
                 K[3] -= r[0] * h[1] + h[0] * r[1] + m * r[0] * r[1];
                 K[4] -= r[1] * h[2] + h[1] * r[2] + m * r[1] * r[2];
                 K[5] -= r[0] * h[2] + h[0] * r[2] + m * r[0] * r[2];
+                UNROLL
                 for (int k = 0; k < 3; k++)
                     h[k] += m * r[k];
             }
             double hr[3];
-            from_link(t->c[i + 1], t->s[i + 1], TWIST[i + 1], h, hr);
+            from_link(ct[(i + 1) * ls], st[(i + 1) * ls], TWIST[i + 1], h, hr);
             memcpy(h, hr, sizeof h);
-            rotate_inertia(t->c[i + 1], t->s[i + 1], TWIST[i + 1], K);
+            rotate_inertia(ct[(i + 1) * ls], st[(i + 1) * ls], TWIST[i + 1], K);
         }
         m += P.mass[i];
+        UNROLL
         for (int k = 0; k < 3; k++)
             h[k] += P.h[i][k];
+        UNROLL
         for (int k = 0; k < 6; k++)
             K[k] += P.inertia_o[i][k];
 
         /* unit rotation about joint i's axis k = (0, ky, kz) */
         const double ky = TWIST[i] ? TWIST[i] : 0.0, kz = TWIST[i] ? 0.0 : 1.0;
-        const double *r = P.reach[i];
+        double r[3];
+        reach(i, r);
         double v[3] = {ky * r[2] - kz * r[1], kz * r[0], -ky * r[0]};
         double L[3], p[3], u[3];
         cross3(h, v, u);
@@ -502,30 +556,35 @@ static void inertia_matrix(const Trig *t, double *restrict M)
         p[0] = m * v[0] + ky * h[2] - kz * h[1];
         p[1] = m * v[1] + kz * h[0];
         p[2] = m * v[2] - ky * h[0];
+        UNROLL
         for (int j = i; j >= 0; j--) {
             if (j < i) {  /* about o_j: into frame j */
                 double Lr[3], pr[3];
-                from_link(t->c[j + 1], t->s[j + 1], TWIST[j + 1], L, Lr);
-                from_link(t->c[j + 1], t->s[j + 1], TWIST[j + 1], p, pr);
+                from_link(ct[(j + 1) * ls], st[(j + 1) * ls], TWIST[j + 1], L, Lr);
+                from_link(ct[(j + 1) * ls], st[(j + 1) * ls], TWIST[j + 1], p, pr);
                 memcpy(L, Lr, sizeof L);
                 memcpy(p, pr, sizeof p);
             }
             if (HAS_A[j] || HAS_D[j]) {  /* about o_{j-1} */
-                cross3(P.reach[j], p, u);
+                double r[3];
+                reach(j, r);
+                cross3(r, p, u);
+                UNROLL
                 for (int k = 0; k < 3; k++)
                     L[k] += u[k];
             }
-            M[NJ * j + i] = M[NJ * i + j] = along_axis(j, L);
+            M[(NJ * j + i) * ls] = M[(NJ * i + j) * ls] = along_axis(j, L);
         }
-        M[NJ * i + i] += P.armature[i];
+        M[(NJ * i + i) * ls] += P.armature[i];
     }
 }
 
-static const char *k_inertia(const double *const *in, const Trig *t, double *M)
+VECTOR_CLONES static void lanes_inertia(const double *restrict x, const double *restrict c,
+                                       const double *restrict s, double *restrict M, int m)
 {
-    (void)in;  /* q enters as its cosines and sines, t */
-    inertia_matrix(t, M);
-    return NULL;
+    (void)x;  /* q enters as its cosines and sines */
+    for (int l = 0; l < m; l++)
+        inertia_matrix(c + l, s + l, LANES, M + l);
 }
 
 /*
@@ -655,8 +714,8 @@ static const char *k_accel(const double *const *in, const Trig *t, double *qdd)
 {
     const double *qd = in[1], *tau = in[2];
     double M[NJ * NJ], h[NJ], fr[NJ];
-    inertia_matrix(t, M);
-    newton_euler(t, qd, ZERO6, h);
+    inertia_matrix(t->c, t->s, 1, M);
+    newton_euler(t->c, t->s, qd, ZERO6, 1, h);
     friction_torque(qd, fr);
     for (int i = 0; i < NJ; i++)
         qdd[i] = tau[i] + fr[i] - h[i];
@@ -837,6 +896,14 @@ VECTOR_CLONES static int all_finite(const double *x, Py_ssize_t n)
 
 typedef const char *(*kernel_t)(const double *const *in, const Trig *t, double *out);
 
+/*
+ * A kernel in lane form over m <= LANES states in structure-of-arrays form: value k of state l
+ * at c[k LANES + l] and s[k LANES + l] for the cosines and sines of input 0 (the angles), at
+ * x[(NJ (j - 1) + k) LANES + l] of input j > 0, and at out[k LANES + l] of the output.
+ */
+typedef void (*lanes_t)(const double *restrict x, const double *restrict c,
+                        const double *restrict s, double *restrict out, int m);
+
 typedef struct {
     const char *func;    /* Python-level name, for messages */
     int nin;             /* number of input arguments */
@@ -845,7 +912,8 @@ typedef struct {
     Py_ssize_t out_size; /* doubles per state of the output */
     int finite_out;      /* the output must be finite */
     int angles;          /* the first input is joint angles: hand the kernel their cos and sin */
-    kernel_t kernel;
+    kernel_t kernel;     /* one state a call, or NULL and: */
+    lanes_t lanes;       /* a lane group a call (angles, then inputs of NJ doubles a state) */
 } Spec;
 
 /* Release the first n views of v. */
@@ -856,6 +924,57 @@ static void release(Py_buffer *v, int n)
 }
 
 #define BLOCK 64  /* states per block of precomputed cosines and sines */
+
+/*
+ * Spec's lane kernel over the n states of the inputs v, LANES at a time: the cosines and sines
+ * of each group's angles in one vectorised pass, they and the other inputs transposed into
+ * structure-of-arrays form, and the kernel's output transposed back.
+ */
+static void each_group(const Spec *s, const Py_buffer *v, Py_ssize_t n, double *out)
+{
+    double x[2 * NJ * LANES], c[NJ * LANES], sn[NJ * LANES], tc[NJ * LANES], ts[NJ * LANES];
+    double y[NJ * NJ * LANES];
+    for (Py_ssize_t i0 = 0; i0 < n; i0 += LANES) {
+        const int m = n - i0 < LANES ? (int)(n - i0) : LANES;
+        sincos_n((const double *)v[0].buf + i0 * NJ, ts, tc, NJ * m);
+        for (int l = 0; l < m; l++)
+            for (int k = 0; k < NJ; k++) {
+                c[k * LANES + l] = tc[l * NJ + k];
+                sn[k * LANES + l] = ts[l * NJ + k];
+            }
+        for (int j = 1; j < s->nin; j++) {
+            const double *src = (const double *)v[j].buf + i0 * NJ;
+            for (int l = 0; l < m; l++)
+                for (int k = 0; k < NJ; k++)
+                    x[(NJ * (j - 1) + k) * LANES + l] = src[l * NJ + k];
+        }
+        s->lanes(x, c, sn, y, m);
+        double *dst = out + i0 * s->out_size;
+        for (int l = 0; l < m; l++)
+            for (Py_ssize_t e = 0; e < s->out_size; e++)
+                dst[l * s->out_size + e] = y[e * LANES + l];
+    }
+}
+
+/* Spec's kernel over the n states of the inputs v, one state a call. */
+static const char *each_state(const Spec *s, const Py_buffer *v, Py_ssize_t n, double *out)
+{
+    const char *err = NULL;
+    double c[BLOCK * NJ], sn[BLOCK * NJ];
+    for (Py_ssize_t i0 = 0; i0 < n && err == NULL; i0 += BLOCK) {
+        Py_ssize_t m = n - i0 < BLOCK ? n - i0 : BLOCK;
+        if (s->angles)  /* one vectorised pass over the block's angles */
+            sincos_n((const double *)v[0].buf + i0 * NJ, sn, c, (int)(m * NJ));
+        for (Py_ssize_t i = i0; i < i0 + m && err == NULL; i++) {
+            const double *in[3];
+            for (int k = 0; k < s->nin; k++)
+                in[k] = (const double *)v[k].buf + i * s->in_size;
+            const Trig t = {c + (i - i0) * NJ, sn + (i - i0) * NJ};
+            err = s->kernel(in, &t, out + i * s->out_size);
+        }
+    }
+    return err;
+}
 
 /* Run spec's kernel over the states of args (inputs..., output). */
 static PyObject *run(const Spec *s, PyObject *const *args, Py_ssize_t nargs)
@@ -899,19 +1018,10 @@ static PyObject *run(const Spec *s, PyObject *const *args, Py_ssize_t nargs)
         }
     }
     double *out = (double *)v[s->nin].buf;
-    double c[BLOCK * NJ], sn[BLOCK * NJ];
-    for (Py_ssize_t i0 = 0; i0 < n && err == NULL; i0 += BLOCK) {
-        Py_ssize_t m = n - i0 < BLOCK ? n - i0 : BLOCK;
-        if (s->angles)  /* one vectorised pass over the block's angles */
-            sincos_n((const double *)v[0].buf + i0 * NJ, sn, c, (int)(m * NJ));
-        for (Py_ssize_t i = i0; i < i0 + m && err == NULL; i++) {
-            const double *in[3];
-            for (int k = 0; k < s->nin; k++)
-                in[k] = (const double *)v[k].buf + i * s->in_size;
-            const Trig t = {c + (i - i0) * NJ, sn + (i - i0) * NJ};
-            err = s->kernel(in, &t, out + i * s->out_size);
-        }
-    }
+    if (s->lanes)
+        each_group(s, v, n, out);
+    else
+        err = each_state(s, v, n, out);
     if (err == NULL && s->finite_out && !all_finite(out, n * s->out_size))
         err = "the result overflowed (inputs too large in magnitude)";
     release(v, got);
@@ -922,23 +1032,24 @@ static PyObject *run(const Spec *s, PyObject *const *args, Py_ssize_t nargs)
     Py_RETURN_NONE;
 }
 
-#define DEFINE(fn, nin_, n0, n1, n2, insz, outsz, fin, ang)                                  \
-    static const Spec spec_##fn = {#fn, nin_, {n0, n1, n2}, insz, outsz, fin, ang, k_##fn}; \
-    static PyObject *py_##fn(PyObject *self, PyObject *const *args, Py_ssize_t nargs)      \
-    {                                                                                      \
-        (void)self;                                                                        \
-        return run(&spec_##fn, args, nargs);                                               \
+#define DEFINE(fn, nin_, n0, n1, n2, insz, outsz, fin, ang, kern, lanes)                     \
+    static const Spec spec_##fn = {#fn, nin_, {n0, n1, n2}, insz, outsz, fin, ang, kern,      \
+                                   lanes};                                                    \
+    static PyObject *py_##fn(PyObject *self, PyObject *const *args, Py_ssize_t nargs)        \
+    {                                                                                        \
+        (void)self;                                                                          \
+        return run(&spec_##fn, args, nargs);                                                 \
     }
 
-DEFINE(fkine, 1, "q", NULL, NULL, NJ, 16, 1, 1)
-DEFINE(jacobian, 1, "q", NULL, NULL, NJ, NJ * NJ, 1, 1)
-DEFINE(gravity, 1, "q", NULL, NULL, NJ, NJ, 1, 1)
-DEFINE(inertia, 1, "q", NULL, NULL, NJ, NJ * NJ, 1, 1)
-DEFINE(rne, 3, "q", "qd", "qdd", NJ, NJ, 1, 1)
-DEFINE(coriolis, 2, "q", "qd", NULL, NJ, NJ * NJ, 1, 1)
-DEFINE(friction, 1, "qd", NULL, NULL, NJ, NJ, 1, 0)
-DEFINE(accel, 3, "q", "qd", "tau", NJ, NJ, 1, 1)
-DEFINE(ikine, 1, "T", NULL, NULL, 16, 8 * NJ, 0, 0)
+DEFINE(fkine, 1, "q", NULL, NULL, NJ, 16, 1, 1, k_fkine, NULL)
+DEFINE(jacobian, 1, "q", NULL, NULL, NJ, NJ * NJ, 1, 1, k_jacobian, NULL)
+DEFINE(gravity, 1, "q", NULL, NULL, NJ, NJ, 1, 1, k_gravity, NULL)
+DEFINE(inertia, 1, "q", NULL, NULL, NJ, NJ * NJ, 1, 1, NULL, lanes_inertia)
+DEFINE(rne, 3, "q", "qd", "qdd", NJ, NJ, 1, 1, NULL, lanes_rne)
+DEFINE(coriolis, 2, "q", "qd", NULL, NJ, NJ * NJ, 1, 1, k_coriolis, NULL)
+DEFINE(friction, 1, "qd", NULL, NULL, NJ, NJ, 1, 0, k_friction, NULL)
+DEFINE(accel, 3, "q", "qd", "tau", NJ, NJ, 1, 1, k_accel, NULL)
+DEFINE(ikine, 1, "T", NULL, NULL, 16, 8 * NJ, 0, 0, k_ikine, NULL)
 
 /*
  * nearest(T, q_present, out) -> status: eq. 16, the solution within the joint limits with the
