@@ -51,7 +51,10 @@ def _options(cmd: click.Command, ctx: click.Context) -> list[str]:
 
 
 def _section(cmd: click.Command, path: str, parent: click.Context | None) -> list[str]:
-    ctx = click.Context(cmd, info_name=path.split()[-1], parent=parent)
+    # A context made as the shell makes it: the group's context_settings (-h as well as --help)
+    # reach every subcommand through its parent.
+    settings = cmd.context_settings if parent is None else {}
+    ctx = click.Context(cmd, info_name=path.split()[-1], parent=parent, **settings)
     usage = " ".join(cmd.collect_usage_pieces(ctx))
     lines = [".SH SYNOPSIS", f".B {_roff(path)}", _roff(usage), ".SH DESCRIPTION"]
     lines.append(_paragraphs(cmd.help or cmd.short_help or ""))
@@ -85,7 +88,7 @@ def _header(name: str, summary: str) -> list[str]:
 
 def pages() -> dict[str, str]:
     """Every generated page: file name -> roff text."""
-    root = click.Context(main, info_name="srtk")
+    root = click.Context(main, info_name="srtk", **main.context_settings)
     out: dict[str, str] = {}
     listing = [".SH COMMANDS"]
     for name, (_, summary) in sorted(COMMANDS.items()):
