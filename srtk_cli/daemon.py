@@ -15,10 +15,20 @@ waiting clients. Signal handlers only record the signal; the main thread then st
 motion ends, the arm holds, power goes off with the brakes set, the logs are closed, and the
 socket and pid file are removed.
 
-Commands (see `Daemon._handlers`): hello, status, power, stop, estop, shutdown and run. A run
-builds a controller from `srtk_cli.controllers.CONTROLLERS` by mode name (or a plug-in class
-named "module:Class"): with its `build(params, q)` classmethod if it has one (q: present joint
-angles, rad), else its constructor with the params as keyword arguments.
+Commands (see `Daemon._handlers`): hello, status, power, stop, estop, shutdown, run, wait and
+push. A run builds a controller from `srtk_cli.controllers.CONTROLLERS` by mode name (or a
+plug-in class named "module:Class"): with its `build(params, q, constants)` classmethod if it
+has one (q: present joint angles, rad; constants: the daemon's `ArmConstants`, from the
+calibration file it was started with), else its constructor with the params as keyword
+arguments. Params are SI (rad, s; a movement scale in s/deg). A waited run streams a "started"
+event (the run, its log, the controller's settings, the present q), then progress and the
+run's own events, then its result.
+
+After a run whose summary asks for ("set_calibration", offsets) (`Calibrate`, ended done), the
+daemon sends that command to the loop and replies only once the ring shows it applied (the
+paper's "Calibration Done"). `wait` blocks until the active run ends and returns its result
+(or the latest run's, marked already_ended). `push` forwards a simulated hand's push to a
+backend that has one (the simulated arm), whatever run is active: it is not a motion command.
 """
 
 from __future__ import annotations
@@ -28,6 +38,7 @@ import fcntl
 import importlib
 import itertools
 import json
+import math
 import os
 import queue
 import re
@@ -50,6 +61,7 @@ import numpy as np
 
 from srtk_cli import __version__, paths
 from srtk_cli.backends import BACKENDS
+from srtk_cli.calibration import ArmConstants, CalibrationFileError, load_constants
 from srtk_cli.controllers import CONTROLLERS, MODE_NAMES, Controller
 from srtk_cli.logger import RunLogger
 from srtk_cli.loop import LoopProcess, LoopProcessError
@@ -72,6 +84,9 @@ PROGRESS_PERIOD = 0.2  # s between progress messages to a client waiting on a ru
 STATE_TIMEOUT = 5.0  # s to wait for the loop to carry out a power/estop/stop command
 RECENT_EVENTS = 100  # events kept for status
 STATUS_EVENTS = 20  # of which status shows the newest
+RUN_COMMANDS = ("set_calibration",)  # loop commands a run's summary may ask for when done
+PUSH_FORCE_MAX = 1000.0  # N: the strongest simulated hand at the wrist centre
+PUSH_DURATION_MAX = 60.0  # s
 _PEERCRED = struct.Struct("3i")  # struct ucred: pid, uid, gid
 
 
@@ -95,6 +110,9 @@ class _Run:
     started: threading.Event = field(default_factory=threading.Event)  # its first record came
     done: threading.Event = field(default_factory=threading.Event)
     result: dict[str, Any] = field(default_factory=dict)
+    faults: list[str] = field(default_factory=list)  # messages of its fault events
+    calibration: threading.Event | None = None  # set once the loop applied its calibration
+    calibrated_at: float = 0.0  # control time of the cycle that applied it
 
     def info(self) -> dict[str, Any]:
         """The run as status shows it."""
@@ -133,6 +151,10 @@ class Daemon:
         self.calibration = calibration
         self.rate_hz = rate_hz
         self.sim_options = sim_options
+        try:
+            self.constants: ArmConstants = load_constants(calibration)
+        except CalibrationFileError as exc:
+            raise SrtkError("bad_request", str(exc)) from None
         self.socket_path = paths.socket_path()
         self.pid_path = paths.pid_path()
         self.started = time.monotonic()
@@ -143,6 +165,8 @@ class Daemon:
         self._latest: np.void | None = None
         self._runs: dict[int, _Run] = {}
         self._active: _Run | None = None
+        self._last_run: _Run | None = None  # the latest run that ended
+        self._calibrating: _Run | None = None  # a run whose calibration the loop is applying
         self._events: deque[dict[str, Any]] = deque(maxlen=RECENT_EVENTS)
         self._stalls = 0  # stall events since start
         self._run_ids = itertools.count(1)
@@ -163,6 +187,8 @@ class Daemon:
             "estop": self._cmd_estop,
             "shutdown": self._cmd_shutdown,
             "run": self._cmd_run,
+            "wait": self._cmd_wait,
+            "push": self._cmd_push,
         }
 
     # ----------------------------------------------------------------- life cycle
@@ -395,11 +421,13 @@ class Daemon:
             "summary": summary,
             "duration": duration,
             "loop": figures,
+            "faults": list(run.faults),
         }
         with self._lock:
             self._runs.pop(run.run_id, None)
             if self._active is run:
                 self._active = None
+            self._last_run = run
         run.done.set()
 
     def _read_events(self) -> None:
@@ -421,13 +449,56 @@ class Daemon:
             else:
                 self._events.append(ev)
             run = self._runs.get(ev.get("run_id"))
+            calibrating = self._calibrating if ev.get("code") == "calibrated" else None
+            if calibrating is not None:
+                self._calibrating = None
+        if calibrating is not None:
+            calibrating.calibrated_at = float(ev["t"])
+            calibrating.calibration.set()
         if run is None:
             return
+        if ev.get("severity") == "fault":
+            run.faults.append(str(ev.get("message") or ev.get("code")))
         self._log_requests.put(("event", run, ev))
         if ev.get("code") == "run_ended":
+            self._after_run(run, ev)
             self._log_requests.put(("close", run, ev))
         elif run.wait and not stall:
             run.messages.put(ev)
+
+    def _after_run(self, run: _Run, ended: dict[str, Any]) -> None:
+        """Carry out the loop command a run's summary asks for when it ended done (before
+        the run stops being active, so no other run can start in between)."""
+        command = (ended.get("summary") or {}).get("command")
+        if ended.get("reason") != "done" or not isinstance(command, list) or not command:
+            return
+        if command[0] not in RUN_COMMANDS:
+            _say(f"run {run.run_id}: ignoring the command {command[0]!r} its summary asks for")
+            return
+        run.calibration = threading.Event()
+        with self._lock:
+            self._calibrating = run
+        try:
+            self.loop.send(tuple(command))
+        except LoopProcessError as exc:  # the result then reports the calibration not applied
+            _say(f"run {run.run_id}: cannot send {command[0]} to the loop: {exc}")
+
+    def _run_result(self, run: _Run) -> dict[str, Any]:
+        """The result of an ended run; after a calibration, only once the ring shows it."""
+        if run.calibration is None:
+            return run.result
+        applied = run.calibration.wait(STATE_TIMEOUT) and self._wait_state(
+            lambda rec: bool(rec["calibrated"]) and float(rec["t"]) >= run.calibrated_at,
+            STATE_TIMEOUT,
+        )
+        if not applied:
+            with self._lock:
+                refusals = [ev for ev in self._events if ev.get("code") == "refused"]
+            why = refusals[-1].get("message") if refusals else "no answer"
+            raise SrtkError(
+                "internal", f"run {run.run_id}: the loop did not apply the calibration: {why}"
+            )
+        return {**run.result, "calibration_applied": True}
 
     def _wait_state(self, condition: Callable[[np.void], bool], timeout: float) -> bool:
         """Wait until the newest cycle record satisfies `condition`; False on timeout."""
@@ -602,13 +673,14 @@ class Daemon:
             raise SrtkError("bad_request", f"run: 'log' must be an absolute path, not {log!r}")
         with self._lock:
             rec = self._latest
-        controller = _build_controller(mode, params, rec["q"].copy())
-        if controller.requires_calibration and not rec["calibrated"]:
+        cls = _controller_class(mode)
+        if cls.requires_calibration and not rec["calibrated"]:
             raise SrtkError(
                 "not_calibrated",
                 f"the arm is not calibrated, so {mode} is refused: run srtk calibrate first "
                 "(only zero-g and calibration run before)",
             )
+        controller = _build_controller(cls, mode, params, rec["q"].copy(), self.constants)
         if not rec["power"]:
             raise SrtkError("power_off", "arm power is off: srtk power on")
         with self._lock:
@@ -638,8 +710,39 @@ class Daemon:
         self._start_run(run, controller)
         if not wait:
             return {"run_id": run_id, "mode": run.mode, "log": str(path), "wait": False}
-        self._stream_run(session, run)
-        return run.result
+        session.send_event(
+            "started", run_id=run_id, mode=run.mode, log=str(path),
+            settings=attrs["gains"], q_deg=np.degrees(rec["q"]),
+        )
+        self._stream_run(session, run, owner=True)
+        return self._run_result(run)
+
+    def _cmd_wait(self, session: _Session, args: dict[str, Any]) -> dict[str, Any]:
+        with self._lock:
+            active, last = self._active, self._last_run
+        run = active or last
+        if run is None:
+            return {"run_id": None, "already_ended": True}
+        if active is not None:
+            self._stream_run(session, run, owner=False)
+        return {**self._run_result(run), "already_ended": active is None}
+
+    def _cmd_push(self, session: _Session, args: dict[str, Any]) -> dict[str, Any]:
+        if not hasattr(BACKENDS[self.backend], "apply_external"):
+            raise SrtkError(
+                "bad_request",
+                f"push simulates a hand on the simulated arm; the {self.backend!r} backend "
+                "has none (push the real arm by hand)",
+            )
+        push = _push_args(args, self.constants.tau_max)
+        self.loop.send(("push", push))
+        with self._lock:
+            run, t = self._active, float(self._latest["t"])
+        if run is not None:  # the push, in the log of the run it disturbs (t: about when)
+            kind, unit = ("force", "N") if "force" in push else ("joint_torque", "N m")
+            message = f"push: {kind} {push[kind]} {unit} for {push['duration']:g} s"
+            self._log_requests.put(("event", run, {"t": t, "code": "push", "message": message}))
+        return {"push": push, **self._state_reply()}
 
     def _start_run(self, run: _Run, controller: Controller) -> None:
         """Send the controller and wait until the loop starts it; if it refuses (power cut or
@@ -670,30 +773,32 @@ class Daemon:
             "params": json.dumps(jsonable(args.get("params") or {})),
             "gains": jsonable(public),  # the controller's settings, defaults included
             "backend": self.backend,
-            "calibration": {"file": str(self.calibration) if self.calibration else None},
+            "calibration": {"file": self.constants.source, **self.constants.as_dict()},
             "rate_hz": self.rate_hz,
             "realtime": json.dumps(self.realtime),
         }
 
-    def _stream_run(self, session: _Session, run: _Run) -> None:
-        """Stream a run's events and progress to its client until it ends; hold if the
-        client goes away."""
+    def _stream_run(self, session: _Session, run: _Run, owner: bool) -> None:
+        """Stream a run's progress (and, to its `owner`, its events) to a client until it
+        ends; hold if the owner goes away (a client that only waits may leave)."""
         try:
             while not run.done.wait(PROGRESS_PERIOD):
                 if session.conn.peer_closed():
                     raise PeerClosedError("client gone")
-                self._send_messages(session, run)
+                if owner:
+                    self._send_messages(session, run)
                 with self._lock:
                     rec, info = self._latest, run.info()
                 session.send_event(
                     "progress", run_id=run.run_id, mode=run.mode, t=info["t"],
                     q_deg=np.degrees(rec["q"]), x_m=rec["x"],
                 )
-            self._send_messages(session, run)
+            if owner:
+                self._send_messages(session, run)
         except OSError:
             with self._lock:
                 still_active = self._active is run
-            if still_active:
+            if owner and still_active:
                 _say(f"client pid {session.peer_pid} left during run {run.run_id}: holding")
                 self.loop.send(("hold",))
             raise
@@ -732,15 +837,75 @@ def _controller_class(mode: str) -> type[Controller]:
     return cls
 
 
-def _build_controller(mode: str, params: dict[str, Any], q: np.ndarray) -> Controller:
-    cls = _controller_class(mode)
+def _build_controller(
+    cls: type[Controller],
+    mode: str,
+    params: dict[str, Any],
+    q: np.ndarray,
+    constants: ArmConstants,
+) -> Controller:
     build = getattr(cls, "build", None)
     try:
-        return build(params, q) if build else cls(**params)
+        return build(params, q, constants) if build else cls(**params)
     except TypeError as exc:
         raise SrtkError("bad_request", f"{mode}: bad parameters: {exc}") from None
     except ValueError as exc:  # the controller's own message, which names its mode
         raise SrtkError("bad_request", str(exc)) from None
+
+
+def _finite_vector(value: Any, n: int, what: str) -> list[float]:
+    """`value` as n finite floats (a JSON list of numbers), or SrtkError naming `what`."""
+    numbers = isinstance(value, list) and len(value) == n
+    numbers = numbers and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+    try:
+        if numbers and all(math.isfinite(v) for v in value):
+            return [float(v) for v in value]
+    except OverflowError:  # a JSON integer beyond any float
+        pass
+    raise SrtkError("bad_request", f"push: {what} must be {n} finite numbers, not {value!r:.100}")
+
+
+def _push_args(args: dict[str, Any], tau_max: np.ndarray) -> dict[str, Any]:
+    """The validated keyword arguments of `SimArm.apply_external` from a push request:
+    exactly one of `force` (3 numbers, N, at the wrist centre in the base frame, at most
+    PUSH_FORCE_MAX) and `joint_torque` (6 numbers, N m, each within the joint's torque limit
+    `tau_max`), and `duration` (s, positive, at most PUSH_DURATION_MAX)."""
+    unknown = sorted(set(args) - {"force", "joint_torque", "duration"})
+    if unknown:
+        raise SrtkError("bad_request", f"push: unknown argument(s) {', '.join(unknown)}")
+    if ("force" in args) == ("joint_torque" in args):
+        raise SrtkError("bad_request", "push: give exactly one of force and joint_torque")
+    duration = args.get("duration")
+    if (
+        isinstance(duration, bool)
+        or not isinstance(duration, int | float)
+        or not 0.0 < duration <= PUSH_DURATION_MAX
+    ):
+        raise SrtkError(
+            "bad_request",
+            f"push: duration must be seconds in (0, {PUSH_DURATION_MAX:g}], not {duration!r}",
+        )
+    push: dict[str, Any] = {"duration": float(duration)}
+    if "force" in args:
+        force = _finite_vector(args["force"], 3, "force (N)")
+        if np.linalg.norm(force) > PUSH_FORCE_MAX:
+            raise SrtkError(
+                "bad_request",
+                f"push: a force of {np.linalg.norm(force):.4g} N is more than a hand's "
+                f"{PUSH_FORCE_MAX:g} N",
+            )
+        push["force"] = force
+    else:
+        torque = _finite_vector(args["joint_torque"], 6, "joint_torque (N m)")
+        for j, (value, limit) in enumerate(zip(torque, tau_max, strict=True)):
+            if abs(value) > limit:
+                raise SrtkError(
+                    "bad_request",
+                    f"push: joint {j + 1} torque {value:g} N m is beyond its limit "
+                    f"{limit:g} N m",
+                )
+        push["joint_torque"] = torque
+    return push
 
 
 def _default_log_path(mode: str) -> Path:

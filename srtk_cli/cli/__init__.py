@@ -17,12 +17,19 @@ from srtk_cli import __version__
 from srtk_cli.protocol import ERRORS, SrtkError
 
 COMMANDS: dict[str, tuple[str, str]] = {
+    "calibrate": ("srtk_cli.cli.calibrate:calibrate", "Calibrate the encoders (eqs. 1-3)."),
     "daemon": ("srtk_cli.cli.daemon:daemon", "Start or stop the daemon that owns the arm."),
     "estop": ("srtk_cli.cli.power:estop", "Emergency stop: cut arm power, set the brakes."),
+    "move-joint": ("srtk_cli.cli.move_joint:move_joint", "Move the joints to a target (eq. 11)."),
     "plot": ("srtk_cli.cli.plot:plot", "Plot a run log."),
+    "positions": ("srtk_cli.cli.teach:list_positions", "List the built-in and taught positions."),
     "power": ("srtk_cli.cli.power:power", "Switch arm power on or off (off sets the brakes)."),
+    "push": ("srtk_cli.cli.push:push", "Push the simulated arm by hand (a force or a torque)."),
     "status": ("srtk_cli.cli.status:status", "Show the arm's state and the loop's timing."),
     "stop": ("srtk_cli.cli.power:stop", "End the current motion now and hold position."),
+    "teach": ("srtk_cli.cli.teach:teach", "Store the present joint angles under a name."),
+    "wait": ("srtk_cli.cli.wait:wait", "Wait for the active run to end and report it."),
+    "zero-g": ("srtk_cli.cli.zero_g:zero_g", "Float the arm: gravity compensation (eq. 4)."),
 }
 
 

@@ -69,18 +69,17 @@ from srtk_cli.controllers.joint_move import (
     DEFAULT_GAINS,
     Gains,
     JointMove,
-    allowed_acceleration,
+    gains_from_params,
     is_positive_number,
     joint_pd,
-    min_scale,
     move_limits,
+    safe_scale,
 )
 from srtk_cli.puma560 import QLIM, QR
 from srtk_cli.types import ArmState, ControlOutput
 
 RAMP_TIME = 0.1  # s: the search target's speed ramps up and down over this
 AMBIGUITY_SIGMAS = 4.0  # noise sigmas of the averaged estimate kept away from half an interval
-RETURN_SCALE_MARGIN = 1.25  # the return move's scale over its minimum, when that is larger
 _ZERO6 = np.zeros(6)
 _ZERO6.flags.writeable = False
 
@@ -155,6 +154,15 @@ class Calibrate(Controller):
         self._speed = np.zeros(6)
         self._return: JointMove | None = None
         self._t_return = 0.0
+
+    @classmethod
+    def build(cls, params: dict[str, Any], q: np.ndarray, constants: ArmConstants) -> Calibrate:
+        """The procedure the daemon runs on the arm of `constants` (its calibration file),
+        from protocol params: `gains` ({kp, kd, ki}; omitted: the defaults) and the
+        constructor's options in SI units. The present joint angles `q` are not needed: the
+        procedure starts from the potentiometers."""
+        options = dict(params)
+        return cls(constants, gains_from_params(options.pop("gains", None)), **options)
 
     # -- the cycle ------------------------------------------------------------------------
 
@@ -264,9 +272,7 @@ class Calibrate(Controller):
     def _begin_return(self, q: np.ndarray, t: float) -> None:
         """Eq. (2) for every joint, then the move back to the start."""
         self.ev_at_nindex = nearest_index(self.ev_at_index, self._c)  # eq. (2)
-        qdd_max = allowed_acceleration(self._limits, self.kp, "paper")
-        lowest, _, _ = min_scale(q, self.q_start, self._limits.qd_max, qdd_max)
-        scale = max(self.return_scale, RETURN_SCALE_MARGIN * lowest)
+        scale = safe_scale(q, self.q_start, self._limits, self.kp, "paper", self.return_scale)
         gains = Gains(self.kp, self.kd, self.ki)
         self._return = JointMove(self.q_start, scale, gains, limits=self._limits)
         self._t_return = t

@@ -87,6 +87,8 @@ PEAK_VELOCITY = 1.875  # max of eq. (9)'s polynomial: peak qd = 1.875 delta / T
 PEAK_ACCELERATION = 10.0 / math.sqrt(3.0)  # max of eq. (10)'s: peak qdd = 5.774 delta / T^2
 SETTLE_SPEED = 0.01  # rad/s: a joint slower than this counts as at rest
 SETTLE_CYCLES = 20  # consecutive cycles within tolerance and at rest
+DEFAULT_SCALE = 0.05  # s/deg: the movement scale when none is given (a 30 deg move takes 1.5 s)
+SCALE_MARGIN = 1.25  # a default scale's margin over the move's minimum, when that is larger
 LAWS = ("paper", "compensated")
 FEEDFORWARDS = ("paper", "inertia")
 _JOINTS = range(6)
@@ -141,6 +143,16 @@ class Gains:
 
 
 DEFAULT_GAINS = Gains(KP_DEFAULT, KD_DEFAULT, KI_DEFAULT)
+
+
+def gains_from_params(value: object) -> Gains | None:
+    """Gains from protocol params: None (the default gains), or an object with exactly the
+    keys kp, kd and ki, six numbers each (`Gains.as_dict`'s form)."""
+    if value is None:
+        return None
+    if not isinstance(value, dict) or set(value) != {"kp", "kd", "ki"}:
+        raise ValueError(f"gains must be an object with keys kp, kd and ki, got {value!r:.200}")
+    return Gains(value["kp"], value["kd"], value["ki"])
 
 
 def load_gains(path: str | Path) -> Gains:
@@ -257,6 +269,22 @@ def min_scale(
     return float(by_accel[ja]), ja, f"peak acceleration limit {qdd_max[ja]:.3g} rad/s^2"
 
 
+def safe_scale(
+    q_initial: np.ndarray,
+    q_final: np.ndarray,
+    limits: MoveLimits,
+    kp: np.ndarray,
+    feedforward: str,
+    floor: float = DEFAULT_SCALE,
+) -> float:
+    """A movement scale (s/deg) for a move: `floor`, or `SCALE_MARGIN` times the move's
+    minimum (`min_scale` with the feed-forward's allowed acceleration) when that is larger,
+    since short moves need larger scales."""
+    qdd_max = allowed_acceleration(limits, kp, feedforward)
+    lowest, _, _ = min_scale(q_initial, q_final, limits.qd_max, qdd_max)
+    return max(floor, SCALE_MARGIN * lowest)
+
+
 def joint_pd(
     q: np.ndarray,
     qd: np.ndarray,
@@ -333,6 +361,28 @@ class JointMove(Controller):
         self._in_tol = 0
         self._peak = np.zeros(6)
         self._error = np.full(6, np.nan)
+
+    @classmethod
+    def build(cls, params: dict[str, Any], q: np.ndarray, constants: ArmConstants) -> JointMove:
+        """The move the daemon runs: protocol params (SI) on the arm of `constants`, validated
+        against its limits and from its present joint angles `q` (rad) before anything moves.
+
+        params: `q_final` (6 angles, rad; required), `scale` (s/deg; omitted or None:
+        `safe_scale` with `DEFAULT_SCALE`), `gains` ({kp, kd, ki}; omitted: the defaults),
+        and the constructor's `feedforward`, `law`, `tolerance_deg`, `settle_timeout`.
+        """
+        options = dict(params)
+        if "q_final" not in options:
+            raise ValueError("move-joint: q_final, the 6 target joint angles (rad), is required")
+        q_final = options.pop("q_final")
+        gains = gains_from_params(options.pop("gains", None))
+        limits = move_limits(constants)
+        scale = options.pop("scale", None)
+        if scale is None:
+            kp = (DEFAULT_GAINS if gains is None else gains).kp
+            feedforward = options.get("feedforward", "paper")
+            scale = safe_scale(q, check_target(q_final, limits), limits, kp, feedforward)
+        return cls(q_final, scale, gains, limits=limits, q_initial=q, **options)
 
     def min_scale(self, q_initial: np.ndarray) -> tuple[float, int, str]:
         """`min_scale` for the move from `q_initial` with this controller's feed-forward."""

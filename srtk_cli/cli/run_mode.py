@@ -1,0 +1,216 @@
+"""The one way a mode command runs: send the run, show its progress, print its result.
+
+`run_mode` sends a run to the daemon (starting the simulated one if none runs), shows a rich
+progress bar on stderr while it runs (only when stderr is a terminal; the run's warnings and
+faults go to stderr either way), then prints the result: a headline, the mode's own details
+(`VIEWS`: e.g. the calibration table), the log path (a line `log: PATH`) and the run's loop
+figures; or, with `--json`, the daemon's result as one JSON object. `show_result` does the
+printing for `srtk wait` too.
+
+Exit codes come from the protocol's error table: a run refused by its controller (the summary's
+`refused`) exits with the mode's refusal code, a run ended by a safety fault or an emergency
+stop with the fault code, a run ended early otherwise (`srtk stop`) with the interrupted code,
+unless the mode counts that as success (zero-g ends that way).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import json
+import math
+import shlex
+import sys
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import click
+from rich.console import Console, RenderableType
+from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+from srtk_cli.client import ensure_daemon
+from srtk_cli.protocol import SrtkError
+
+
+@dataclass(frozen=True)
+class ModeView:
+    """How a mode's result reads: its details renderer ("module:function" taking the summary
+    and returning rich renderables, or None), the end reasons that count as success, and
+    the error code of a refusal."""
+
+    details: str | None = None
+    success: frozenset[str] = frozenset({"done"})
+    refusal: str = "bad_request"
+
+
+VIEWS: dict[str, ModeView] = {
+    "calibrate": ModeView("srtk_cli.cli.calibrate:details", refusal="not_calibrated"),
+    "move-joint": ModeView("srtk_cli.cli.move_joint:details"),
+    "zero-g": ModeView(success=frozenset({"done", "stopped"})),
+}
+DEFAULT_VIEW = ModeView(success=frozenset({"done", "stopped"}))  # hold, plug-ins
+
+Total = Callable[[dict[str, Any]], float | None]
+"""A run's expected duration (s) from its "started" event, for the progress bar."""
+
+
+class FiniteFloat(click.ParamType):
+    """A finite number (click's FLOAT lets 'nan' and 'inf' through, which JSON cannot carry),
+    optionally positive."""
+
+    name = "number"
+
+    def __init__(self, positive: bool = False) -> None:
+        self.positive = positive
+
+    def convert(
+        self, value: Any, param: click.Parameter | None, ctx: click.Context | None
+    ) -> float:
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not a number", param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        if self.positive and number <= 0:
+            self.fail(f"{value!r} is not a positive number", param, ctx)
+        return number
+
+
+NUMBER = FiniteFloat()
+POSITIVE = FiniteFloat(positive=True)
+
+log_option = click.option(
+    "--log", type=click.Path(dir_okay=False, path_type=Path),
+    help="The run's HDF5 log file (never overwritten); default: a new file in the log "
+    "directory.",
+)
+no_wait_option = click.option(
+    "--no-wait", is_flag=True, help="Return once the run has started (srtk wait waits for it)."
+)
+json_option = click.option(
+    "--json", "as_json", is_flag=True, help="Print the result as one JSON object."
+)
+
+
+def command_line() -> str:
+    """The command as typed, for the log's `command` attribute."""
+    return shlex.join(["srtk", *sys.argv[1:]])
+
+
+def run_mode(
+    mode: str,
+    params: dict[str, Any],
+    *,
+    log: Path | None = None,
+    wait: bool = True,
+    as_json: bool = False,
+    total: Total | None = None,
+) -> None:
+    """Run `mode` with protocol `params` (SI) on the daemon and report it (see the module)."""
+    args: dict[str, Any] = {"mode": mode, "params": params, "wait": wait, "command": command_line()}
+    if log is not None:
+        args["log"] = str(log.expanduser().absolute())
+    with ensure_daemon() as client:
+        if not wait:
+            reply = _plain(client.request("run", args))
+            if as_json:
+                click.echo(json.dumps(reply))
+            else:
+                run = f"run {reply['run_id']} ({reply['mode']})"
+                click.echo(f"{run} started; srtk wait waits for it")
+                click.echo(f"log: {reply['log']}")
+            return
+        result = follow(client.stream("run", args), total)
+    show_result(result, as_json)
+
+
+def follow(messages: Iterator[dict[str, Any]], total: Total | None = None) -> dict[str, Any]:
+    """Consume a run's streamed messages, drawing progress on a terminal's stderr and
+    printing the run's warnings and faults there; return the final reply."""
+    console = Console(stderr=True)
+    bar = None
+    if console.is_terminal:
+        bar = Progress(
+            SpinnerColumn(), TextColumn("{task.description}"), BarColumn(),
+            TextColumn("{task.fields[t]:.1f} s"), TimeElapsedColumn(),
+            console=console, transient=True,
+        )
+    with bar or contextlib.nullcontext():
+        task, expected = None, None
+        for msg in messages:
+            kind = msg.get("event")
+            if kind is None:
+                return _plain(msg)
+            if kind == "log" and msg.get("severity") in ("warn", "fault"):
+                text = f"srtk: {msg['severity']}: {msg.get('message') or msg.get('code')}"
+                console.print(text, markup=False, highlight=False)
+            if bar is None or kind not in ("started", "progress"):
+                continue
+            if task is None:
+                expected = total(msg) if total and kind == "started" else None
+                name = f"{msg['mode']} (run {msg['run_id']})"
+                task = bar.add_task(name, total=expected, t=0.0)
+            if kind == "progress":
+                t = float(msg["t"])
+                bar.update(task, t=t, completed=min(t, expected) if expected else None)
+    raise SrtkError("disconnected", "the daemon's reply to the run ended early")
+
+
+def show_result(result: dict[str, Any], as_json: bool = False) -> None:
+    """Print an ended run's result (see the module); raise the SrtkError its end calls for."""
+    view = VIEWS.get(result["mode"], DEFAULT_VIEW)
+    if as_json:
+        click.echo(json.dumps(result))
+    else:
+        console = Console()
+        summary = result.get("summary") or {}
+        console.print(
+            f"run {result['run_id']} ({result['mode']}): {result['reason']} after "
+            f"{result['duration']:.3f} s", markup=False, highlight=False,
+        )
+        if view.details:
+            module, _, function = view.details.partition(":")
+            details: Callable[[dict], list[RenderableType]] = getattr(
+                importlib.import_module(module), function
+            )
+            for part in details(summary):
+                console.print(part)
+        click.echo(f"log: {result['log']}")
+        click.echo(loop_figures(result["loop"]))
+    failure = _failure(result, view)
+    if failure is not None:
+        raise failure
+
+
+def loop_figures(loop: dict[str, Any]) -> str:
+    """A run's loop figures on one line: cycles, overruns, lateness and compute time (us)."""
+    parts = [
+        f"{name} p50 {v['p50']:.1f} p99 {v['p99']:.1f} max {v['max']:.1f} us"
+        for name, v in (("late", loop["late_us"]), ("compute", loop["compute_us"]))
+    ]
+    return f"loop: {loop['cycles']} cycles, {loop['overruns']} overruns; " + "; ".join(parts)
+
+
+def _failure(result: dict[str, Any], view: ModeView) -> SrtkError | None:
+    run = f"run {result['run_id']} ({result['mode']})"
+    refused = (result.get("summary") or {}).get("refused")
+    if refused:
+        reasons = refused if isinstance(refused, list) else [refused]
+        return SrtkError(
+            view.refusal, f"{run} refused, the arm holds where it is: " + "; ".join(reasons)
+        )
+    reason = result["reason"]
+    if reason in ("fault", "estop"):
+        why = "; ".join(result.get("faults") or []) or "see srtk status"
+        cause = "an emergency stop" if reason == "estop" else "a safety fault"
+        return SrtkError("fault", f"{run} ended by {cause}: {why}")
+    if reason not in view.success:
+        return SrtkError("interrupted", f"{run} ended before it finished: {reason}")
+    return None
+
+
+def _plain(reply: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in reply.items() if k not in ("id", "ok")}
