@@ -21,6 +21,7 @@ from typing import Any
 
 import pytest
 
+from srtk_cli.cli.daemon import process_alive as pid_alive
 from srtk_cli.client import Client
 from srtk_cli.paths import PID_NAME, SOCKET_NAME
 
@@ -39,17 +40,6 @@ def wait_until(condition: Callable[[], Any], timeout: float = TIMEOUT, what: str
         if time.monotonic() > deadline:
             pytest.fail(f"timed out after {timeout:g} s waiting for {what or condition}")
         time.sleep(0.02)
-
-
-def pid_alive(pid: int) -> bool:
-    """Whether a process still runs: a zombie is dead once its last thread has exited (its
-    main thread turns zombie first; the others, and its open files, may linger a moment)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            zombie = f.read().rpartition(")")[2].split()[0] == "Z"
-        return not zombie or len(os.listdir(f"/proc/{pid}/task")) > 1
-    except FileNotFoundError:
-        return False
 
 
 def isolated_env(root: Path) -> dict[str, str]:

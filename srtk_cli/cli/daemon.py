@@ -64,14 +64,14 @@ def stop(timeout: float) -> None:
         client.request("shutdown")
         path = client.path
     deadline = time.monotonic() + timeout
-    while path.exists() or pid_path().exists() or _alive(pid):
+    while path.exists() or pid_path().exists() or process_alive(pid):
         if time.monotonic() > deadline:
             raise SrtkError("timeout", f"the daemon (pid {pid}) did not exit within {timeout:g} s")
         time.sleep(0.05)
     click.echo(f"srtk daemon stopped (pid {pid})")
 
 
-def _alive(pid: int) -> bool:
+def process_alive(pid: int) -> bool:
     """Whether a process still runs. A zombie waiting to be reaped does not, once its last
     thread has exited (the main thread turns zombie first, the others may linger a moment)."""
     try:
