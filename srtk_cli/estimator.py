@@ -40,8 +40,11 @@ class Estimator:
         self._samples = 0
         self._pot_sum = np.zeros(6)
         self._counter_prev: np.ndarray | None = None
-        self._qd = np.zeros(6)
+        self._qd = np.zeros(6)  # replaced each cycle, never mutated: handed out uncopied
         self._inv_cpr = 1.0 / constants.counts_per_rad
+        # y[k] = (1 - a) y[k-1] + a v[k], v[k] = (counter[k] - counter[k-1]) / (cpr dt)
+        self._keep = 1.0 - self.alpha
+        self._qd_gain = self.alpha * self._inv_cpr / dt
 
     def set_calibration(self, offset_counts: np.ndarray) -> None:
         """Use a calibrated offset (counts, EV_calibrated = counter + offset) from now on."""
@@ -60,8 +63,11 @@ class Estimator:
             self.offset = self._pot_sum / self._samples
         prev = self._counter_prev
         if prev is not None:
-            raw = (counter - prev) * self._inv_cpr / self.dt
-            self._qd += self.alpha * (raw - self._qd)
+            qd = (counter - prev) * self._qd_gain
+            qd += self._keep * self._qd
+            self._qd = qd
         self._counter_prev = counter.copy()
-        q = (counter + self.offset - self.c.ev_zero) * self._inv_cpr
-        return ArmState(q, self._qd.copy(), self.calibrated, signals)
+        q = counter + self.offset
+        q -= self.c.ev_zero
+        q *= self._inv_cpr
+        return ArmState(q, self._qd, self.calibrated, signals)

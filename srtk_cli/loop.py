@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import itertools
 import multiprocessing
 import os
 import pickle
@@ -49,6 +50,26 @@ from srtk_cli.types import NAN6, ArmState, ControlOutput
 PARENT_CHECK_CYCLES = 100
 _EVENT_BACKLOG = 1000  # queued events beyond this are dropped (and counted)
 _BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _span(*names: str) -> slice:
+    """The record slice covering fields `names`, which must be adjacent in this order."""
+    for a, b in itertools.pairwise(names):
+        if FIELDS[a].stop != FIELDS[b].start:
+            raise RuntimeError(f"ring fields {a} and {b} are not adjacent")
+    return slice(FIELDS[names[0]].start, FIELDS[names[-1]].stop)
+
+
+# The record's vector fields are filled by two concatenations, its scalars one by one.
+_VECTORS = _span("q", "qd", "q_des", "qd_des", "qdd_des", "tau_cmd", "tau", "x", "x_des", "f_ext")
+_TRUTH = _span("sim_q", "sim_qd")
+_NAN12 = (NAN6, NAN6)
+_T, _RUN_ID, _LATE_NS, _COMPUTE_NS, _MISSED, _OVERRUN = (
+    INDEX[k] for k in ("t", "run_id", "late_ns", "compute_ns", "missed", "overrun")
+)
+_POWER, _BRAKES, _CALIBRATED, _FAULTS, _MODE = (
+    INDEX[k] for k in ("power", "brakes", "calibrated", "faults", "mode")
+)
 
 
 def _utc_now() -> str:
@@ -92,6 +113,8 @@ class Loop:
         self.stop_requested = False
         self.powered = False  # as of the latest reading or power command
         self._row = empty_row()
+        self._row_vectors = self._row[_VECTORS]
+        self._row_truth = self._row[_TRUTH]
         self._outbox: deque[bytes] = deque()
         self._dropped = 0
         self._poll = select.poll()  # cheaper than Connection.poll, once a cycle
@@ -317,34 +340,21 @@ class Loop:
         compute = now_ns() - start_ns
 
         row = self._row
-        row[INDEX["t"]] = t
-        row[INDEX["run_id"]] = self.run_id
-        row[FIELDS["q"]] = q
-        row[FIELDS["qd"]] = state.qd
-        row[FIELDS["q_des"]] = out.q_des
-        row[FIELDS["qd_des"]] = out.qd_des
-        row[FIELDS["qdd_des"]] = out.qdd_des
-        row[FIELDS["tau_cmd"]] = out.tau
-        row[FIELDS["tau"]] = tau
-        row[FIELDS["x"]] = pose[:3, 3]
-        row[FIELDS["x_des"]] = out.x_des
-        row[FIELDS["f_ext"]] = state.f_ext
-        row[INDEX["late_ns"]] = late_ns
-        row[INDEX["compute_ns"]] = compute
-        row[INDEX["missed"]] = missed
-        row[INDEX["overrun"]] = late_ns >= self.period_ns
+        row[_T] = t
+        row[_RUN_ID] = self.run_id
+        vectors = (q, state.qd, out.q_des, out.qd_des, out.qdd_des, out.tau, tau, pose[:3, 3])
+        np.concatenate((*vectors, out.x_des, state.f_ext), out=self._row_vectors)
+        row[_LATE_NS] = late_ns
+        row[_COMPUTE_NS] = compute
+        row[_MISSED] = missed
+        row[_OVERRUN] = late_ns >= self.period_ns
         truth = self.backend.truth()
-        if truth is None:
-            row[FIELDS["sim_q"]] = NAN6
-            row[FIELDS["sim_qd"]] = NAN6
-        else:
-            row[FIELDS["sim_q"]] = truth[0]
-            row[FIELDS["sim_qd"]] = truth[1]
-        row[INDEX["power"]] = sig.power
-        row[INDEX["brakes"]] = sig.brakes
-        row[INDEX["calibrated"]] = state.calibrated
-        row[INDEX["faults"]] = faults
-        row[INDEX["mode"]] = self.mode
+        np.concatenate(_NAN12 if truth is None else truth, out=self._row_truth)
+        row[_POWER] = sig.power
+        row[_BRAKES] = sig.brakes
+        row[_CALIBRATED] = state.calibrated
+        row[_FAULTS] = faults
+        row[_MODE] = self.mode
         self.ring.write(row)
 
         # ---- after the output: events, reactions, commands (events first: they belong to

@@ -96,8 +96,6 @@ class Safety:
         self.v_max = c.dac_volts_max
         self.v_max6 = np.full(6, c.dac_volts_max)
         self.tau_low = -c.tau_max
-        self._finite_buf = np.empty(18)
-        self._suspect = np.empty(30, bool)
         # Below this torque nothing saturates: not tau_max, not the DAC, not the current limit.
         self.tau_linear = np.minimum(
             c.tau_max,
@@ -105,6 +103,26 @@ class Safety:
             * c.torque_constant
             * np.minimum(c.current_max, c.amps_per_volt * c.dac_volts_max),
         )
+        # The fast path's one test, |x - centre| <= half_width for x = (tau_cmd, q, qd,
+        # q_des - q), holds only if every value is finite and clear of every limit; the
+        # widths are a little narrower than the limits so that rounding cannot let a value at
+        # a limit through (such a cycle takes the exact path).
+        narrow = 1.0 - 1e-9
+        q_mid, q_half = (self.q_high + self.q_low) / 2, (self.q_high - self.q_low) / 2
+        self._centre = np.concatenate([np.zeros(6), q_mid, np.zeros(12)])
+        self._half_width = narrow * np.concatenate(
+            [
+                self.tau_linear,
+                q_half,
+                np.broadcast_to(c.qd_max, 6),
+                np.broadcast_to(c.following_error_max, 6),
+            ]
+        )
+        self._x = np.empty(24)
+        self._x_state = self._x[:18]
+        self._x_e = self._x[18:]  # q_des - q, NaN (no desired position) counts as no error
+        self._x_ok = np.empty(24, bool)
+        self._suspect = np.empty(30, bool)
         self.q_low_deg = np.degrees(self.q_low)
         self.q_high_deg = np.degrees(self.q_high)
         self.fe_max_deg6 = np.full(6, np.degrees(c.following_error_max))
@@ -144,19 +162,26 @@ class Safety:
     def apply(self, state: ArmState, out: ControlOutput) -> tuple[np.ndarray, np.ndarray, int]:
         """Limit one cycle's command: return (applied torque N m, DAC volts, `Fault` bitmask)."""
         q, qd, tau_cmd = state.q, state.qd, out.tau
-        buf = self._finite_buf
-        buf[:6] = q
-        buf[6:12] = qd
-        buf[12:] = tau_cmd
-        if not np.isfinite(buf).all():
-            j = int(np.flatnonzero(~np.isfinite(buf))[0]) % 6
+        x, x_e = self._x, self._x_e
+        np.concatenate((tau_cmd, q, qd), out=self._x_state)
+        np.subtract(out.q_des, q, x_e)
+        np.subtract(x, self._centre, x)
+        np.abs(x, x)
+        np.fmax(x_e, 0.0, x_e)  # NaN -> 0
+        if np.count_nonzero(np.less_equal(x, self._half_width, self._x_ok)) == 24:
+            if not state.signals.power:  # the fast path: finite, nothing near any limit
+                return _ZERO6, _ZERO6, 0
+            return tau_cmd, tau_cmd * self.c.volts_per_nm, 0
+        values = np.concatenate((q, qd, tau_cmd))
+        if not np.isfinite(values).all():
+            j = int(np.flatnonzero(~np.isfinite(values))[0]) % 6
             msg = f"joint {j + 1}: not finite: q={q[j]}, qd={qd[j]}, tau={tau_cmd[j]}"
             self.report(Fault.NOT_FINITE, j, msg)
             return _ZERO6, _ZERO6, int(Fault.NOT_FINITE)
         if not state.signals.power:
             return _ZERO6, _ZERO6, 0
         c = self.c
-        sb = self._suspect  # the fast path: nothing near any limit
+        sb = self._suspect  # the exact test of the fast path's condition
         np.greater(np.abs(tau_cmd), self.tau_linear, out=sb[0:6])
         np.less(q, self.q_low, out=sb[6:12])
         np.greater(q, self.q_high, out=sb[12:18])

@@ -30,12 +30,20 @@ from srtk_cli.calibration import ArmConstants, amplifier_torque, q_to_ev
 from srtk_cli.puma560 import QLIM, QR, accel, fkine, friction, gravity, inertia, jacobian
 from srtk_cli.types import NAN3, Signals
 
+_NOISE_ROWS = 256  # potentiometer noise drawn this many readings at a time
+_count_nonzero = np.count_nonzero
+
 
 def _vector(value: object, n: int, name: str) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.shape != (n,) or not np.all(np.isfinite(arr)):
         raise ValueError(f"sim: {name} must be {n} finite numbers, got {value!r}")
     return arr.copy()
+
+
+def _frozen(arr: np.ndarray) -> np.ndarray:
+    arr.flags.writeable = False
+    return arr
 
 
 class SimArm(Backend):
@@ -81,8 +89,9 @@ class SimArm(Backend):
         self._counter_offset = start.astype(np.int64) - np.floor(ev).astype(np.int64)
         self._inv_e_delta = 1.0 / c.e_delta
         self._pulse = self._pulse_interval(ev)
-        self._index_count = np.zeros(6, np.int64)
-        self._index_seq = np.zeros(6, np.int64)
+        # Replaced (never mutated) when a pulse is latched, so read() hands them out uncopied.
+        self._index_count = _frozen(np.zeros(6, np.int64))
+        self._index_seq = _frozen(np.zeros(6, np.int64))
         self.power = False
         self.brakes = True
         self.force_sensor = force_sensor
@@ -97,6 +106,32 @@ class SimArm(Backend):
         self._ext_tau = np.zeros(6)
         self._ext_steps = 0
         self._m: np.ndarray | None = None
+        # Per-cycle constants and work buffers (the loop's critical path allocates little).
+        self._v_low, self._v_high = np.full(6, -c.dac_volts_max), np.full(6, c.dac_volts_max)
+        self._pot_low = np.full(6, c.pot_volts_range[0])
+        self._pot_high = np.full(6, c.pot_volts_range[1])
+        self._noise = np.empty((0, 6))  # rows of pot_zero + noise, drawn _NOISE_ROWS at a time
+        self._noise_next = 0
+        self._ev, self._ev_q = ev, q0  # EV of the q it was computed for (q is never mutated)
+        self._g, self._g_q = None, None  # gravity(q) of the q it was computed for
+        self._zero6 = np.zeros(6)
+        self._buf = np.empty(6)
+        self._flags = np.empty(6, bool)
+        self._reduced_cache: dict[bytes, tuple] = {}  # _reduced's, for the present M
+        # Per stuck set (key: the stuck mask's bytes): the M_FF index, I_FF, S as indices,
+        # I_S (rows of I), and the Coulomb levels of S (+q, and -q negated).
+        self._split = {}
+        for bits in range(64):
+            stuck = np.array([bits >> j & 1 for j in range(6)], bool)
+            free, idx = np.flatnonzero(~stuck), np.flatnonzero(stuck)
+            self._split[stuck.tobytes()] = (
+                np.ix_(free, free),
+                np.eye(free.size),
+                idx,
+                np.eye(6)[idx],
+                self._c_pos[idx],
+                -self._c_neg[idx],
+            )
 
     # -- the signals --------------------------------------------------------------------
 
@@ -106,20 +141,30 @@ class SimArm(Backend):
 
     def read(self) -> Signals:
         """Encoders, latched index pulses, potentiometers, force sensor, power and brakes."""
-        c = self.c
-        ev = q_to_ev(self.q, c)
-        counts = np.floor(ev).astype(np.int64) + self._counter_offset
+        q = self.q
+        ev = self._ev if self._ev_q is q else q_to_ev(q, self.c)
+        counts = np.floor(ev).astype(np.int64)
+        counts += self._counter_offset
         # PV = (EV - PI) / PS + bias + noise: eq. (1) inverted, plus the pot's errors
-        pot = ev * self._inv_ps + self._pot_zero + c.pot_noise_volts * self._rng.standard_normal(6)
-        np.minimum(np.maximum(pot, c.pot_volts_range[0], out=pot), c.pot_volts_range[1], out=pot)
+        k = self._noise_next
+        if k == len(self._noise):
+            c = self.c
+            noise = self._rng.standard_normal((_NOISE_ROWS, 6))
+            self._noise = self._pot_zero + c.pot_noise_volts * noise
+            k = 0
+        self._noise_next = k + 1
+        pot = ev * self._inv_ps
+        pot += self._noise[k]
+        np.maximum(pot, self._pot_low, out=pot)
+        np.minimum(pot, self._pot_high, out=pot)
         if self.force_sensor:
-            force = fkine(self.q)[:3, :3].T @ (self._ext_force if self._ext_steps else np.zeros(3))
+            force = fkine(q)[:3, :3].T @ (self._ext_force if self._ext_steps else np.zeros(3))
         else:
             force = NAN3.copy()
         return Signals(
             counts,
-            self._index_count.copy(),
-            self._index_seq.copy(),
+            self._index_count,
+            self._index_seq,
             pot,
             force,
             self.power,
@@ -162,46 +207,65 @@ class SimArm(Backend):
             self._ext_steps -= 1
         if not self.power:
             return  # brakes on: nothing moves
-        volts = np.round(dac_volts / self._lsb) * self._lsb  # DAC quantisation
-        np.clip(volts, -c.dac_volts_max, c.dac_volts_max, out=volts)
+        volts = np.divide(dac_volts, self._lsb)  # DAC quantisation
+        np.rint(volts, volts)
+        volts *= self._lsb
+        np.maximum(volts, self._v_low, out=volts)
+        np.minimum(volts, self._v_high, out=volts)
         tau = amplifier_torque(volts, c)
         if self._ext_steps:
             tau = tau + self._ext_tau
             if self._ext_force.any():
                 tau += jacobian(self.q)[:3].T @ self._ext_force
         self._m = None
+        self._reduced_cache.clear()
         for _ in range(c.sim_substeps):
             if not self._substep(tau):
                 return  # held at rest by static friction: the later substeps are the same
-        pulse = self._pulse_interval(q_to_ev(self.q, c))
+        q = self.q
+        ev = self._ev = q_to_ev(q, c)
+        self._ev_q = q
+        pulse = self._pulse_interval(ev)
         crossed = pulse != self._pulse
-        if crossed.any():
+        if _count_nonzero(crossed):
             edge_ev = c.e_first + np.maximum(pulse, self._pulse) * c.e_delta
             latched = np.floor(edge_ev).astype(np.int64) + self._counter_offset
-            self._index_count[crossed] = latched[crossed]
-            self._index_seq[crossed] += 1
+            index_count, index_seq = self._index_count.copy(), self._index_seq.copy()
+            index_count[crossed] = latched[crossed]
+            index_seq[crossed] += 1
+            self._index_count, self._index_seq = _frozen(index_count), _frozen(index_seq)
             self._pulse = pulse
 
     # -- the physics --------------------------------------------------------------------
 
     def _substep(self, tau: np.ndarray) -> bool:
         """One semi-implicit Euler step; False if the whole arm stayed at rest."""
-        qd = self.qd
-        if not qd.any():
+        qd, q = self.qd, self.q
+        if not _count_nonzero(qd):
             # All at rest: the generalised force is tau - G(q) (no velocity, no Coulomb yet).
-            b = tau - gravity(self.q)
-            if (np.abs(b - self._c_mid) <= self._c_half).all():
+            if self._g_q is not q:
+                self._g, self._g_q = gravity(q), q
+            b = tau - self._g
+            buf, flags = self._buf, self._flags
+            np.subtract(b, self._c_mid, buf)
+            np.abs(buf, buf)
+            np.less_equal(buf, self._c_half, flags)
+            if _count_nonzero(flags) == 6:
                 return False
             qdd = self._stiction(self._all, b)
         else:
-            qdd = accel(self.q, qd, tau)
-            rest = qd == 0.0
-            if rest.any():
+            qdd = accel(q, qd, tau)
+            rest = np.equal(qd, 0.0, self._flags)
+            if _count_nonzero(rest):
                 qdd = self._stiction(rest, self._inertia() @ qdd)
-        qd_new = qd + self._h * qdd
-        qd_new *= qd * qd_new >= 0.0  # a joint whose velocity crossed zero stops there
-        self.qd = qd_new
-        self.q = self.q + self._h * qd_new
+        qd_new = qdd * self._h
+        qd_new += qd
+        buf = np.multiply(qd, qd_new, self._buf)
+        qd_new *= np.greater_equal(buf, self._zero6, self._flags)  # a joint whose velocity
+        self.qd = qd_new  # crossed zero stops there
+        q_new = qd_new * self._h
+        q_new += q
+        self.q = q_new
         return True
 
     def _inertia(self) -> np.ndarray:
@@ -218,22 +282,34 @@ class SimArm(Backend):
         static friction holds it. A stuck joint whose drive exceeds its Coulomb level is
         released (largest excess first) with Coulomb friction opposing its motion.
         """
-        m = self._inertia()
-        b = b.copy()
         stuck = rest.copy()
         while True:
-            free = ~stuck
-            qdd = np.zeros(6)
-            if free.any():
-                qdd[free] = dposv(m[free][:, free], b[free])[1]
-            idx = np.flatnonzero(stuck)
+            q_map, d_map, idx, c_pos, c_neg = self._reduced(stuck)
+            qdd = q_map @ b
             if idx.size == 0:
                 return qdd
-            drive = b[idx] - m[idx] @ qdd
-            excess = np.maximum(drive - self._c_pos[idx], -self._c_neg[idx] - drive)
-            k = int(np.argmax(excess))
+            drive = d_map @ b
+            excess = np.maximum(drive - c_pos, c_neg - drive)
+            k = int(excess.argmax())
             if excess[k] <= 0.0:
                 return qdd
             j = idx[k]
             stuck[j] = False
+            b = b.copy()
             b[j] += -self._c_pos[j] if drive[k] > 0 else self._c_neg[j]
+
+    def _reduced(self, stuck: np.ndarray) -> tuple:
+        """For a stuck set S (free set F) and the present M: the map Q of b to qdd (qdd_F =
+        M_FF^-1 b_F, qdd_S = 0), the map D of b to the stuck joints' drive b_S - M_SF qdd_F,
+        S as indices, and the Coulomb levels of S (+q, and -q negated). Cached per M."""
+        key = stuck.tobytes()
+        reduced = self._reduced_cache.get(key)
+        if reduced is None:
+            m = self._inertia()
+            block, eye_f, idx, eye_s, c_pos, c_neg = self._split[key]
+            q_map = np.zeros((6, 6))
+            if eye_f.size:
+                q_map[block] = dposv(m[block], eye_f)[1]
+            d_map = eye_s - m[idx] @ q_map
+            reduced = self._reduced_cache[key] = (q_map, d_map, idx, c_pos, c_neg)
+        return reduced

@@ -148,8 +148,13 @@ class Calibrate(Controller):
         self.fraction = np.full(6, np.nan)
         self.q_start = np.full(6, np.nan)
         self.ev_present = np.full(6, np.nan)
-        self._stopping = np.zeros(6, bool)
+        self._moving = np.ones(6, bool)  # joints whose search has not been stopped
+        self._found_new = False  # an index pulse has been seen that _search has not handled
+        self._seq_checked = b""  # index_seq as of the latest check for new pulses
+        self._travelled = np.empty(6)
+        self._too_far = np.empty(6, bool)
         self._direction = np.ones(6)
+        self._goal = np.zeros(6)
         self._target = np.zeros(6)
         self._speed = np.zeros(6)
         self._return: JointMove | None = None
@@ -172,10 +177,15 @@ class Calibrate(Controller):
         if self._counter0 is None:
             self._counter0 = sig.encoder.copy()
             self._seq0 = sig.index_seq.copy()
-        seen = (sig.index_seq != self._seq0) & ~self.found
-        if seen.any():
-            self.index_count[seen] = sig.index_count[seen]
-            self.found |= seen
+            self._seq_checked = self._seq0.tobytes()
+        seq = sig.index_seq
+        if seq.tobytes() != self._seq_checked:  # a joint's pulse count has changed
+            self._seq_checked = seq.tobytes()
+            seen = (seq != self._seq0) & ~self.found
+            if seen.any():
+                self.index_count[seen] = sig.index_count[seen]
+                self.found |= seen
+                self._found_new = True
         dt = t - self._t_prev
         self._t_prev = t
         if self.phase == "average":
@@ -228,28 +238,42 @@ class Calibrate(Controller):
             self.phase = "refused"
             return
         self._direction = np.where(self.q_start <= QR, 1.0, -1.0)
+        self._goal = self._direction * self.search_speed  # the target's speed; 0 once stopping
         self._target = self.q_start.copy()
         self.phase = "search"
 
+    def _stop(self, j: int) -> None:
+        """Stop joint j's search: its target's speed ramps down to zero."""
+        self._moving[j] = False
+        self._goal[j] = 0.0
+
     def _search(self, q: np.ndarray, state: ArmState, dt: float, t: float) -> ControlOutput:
         """Ramp each joint's target towards READY until its index pulse, then stop it."""
-        for j in np.flatnonzero(self.found & ~self._stopping):
-            self._stopping[j] = True
-            self._index_seen(j)
-        too_far = ~self._stopping & (np.abs(self._target - self.q_start) >= self.travel)
-        for j in np.flatnonzero(too_far):
-            self._stopping[j] = True
-            self.refused.append(
-                f"joint {j + 1}: no index pulse within {math.degrees(self.travel[j]):.2f} deg "
-                f"of travel ({self.travel[j] / self.interval[j]:g} index intervals)"
-            )
-        goal = np.where(self._stopping, 0.0, self._direction * self.search_speed)
+        if self._found_new:
+            self._found_new = False
+            for j in np.flatnonzero(self.found & self._moving):
+                self._stop(j)
+                self._index_seen(j)
+        np.subtract(self._target, self.q_start, out=self._travelled)
+        np.abs(self._travelled, out=self._travelled)
+        too_far = np.greater_equal(self._travelled, self.travel, out=self._too_far)
+        too_far &= self._moving
+        if np.count_nonzero(too_far):
+            for j in np.flatnonzero(too_far):
+                self._stop(j)
+                self.refused.append(
+                    f"joint {j + 1}: no index pulse within {math.degrees(self.travel[j]):.2f} "
+                    f"deg of travel ({self.travel[j] / self.interval[j]:g} index intervals)"
+                )
         step = self.search_accel * dt
-        self._speed += np.clip(goal - self._speed, -step, step)
+        change = self._goal - self._speed
+        np.maximum(change, -step, out=change)
+        np.minimum(change, step, out=change)
+        self._speed += change
         self._target += self._speed * dt
         tau = joint_pd(q, state.qd, self._target, self._speed, self.kp, self.kd)
         out = ControlOutput(tau, self._target.copy(), self._speed.copy(), _ZERO6)
-        if self._stopping.all() and not self._speed.any():
+        if not np.count_nonzero(self._moving) and not np.count_nonzero(self._speed):
             if self.refused:
                 self.phase = "refused"
                 return out._replace(done=True)

@@ -285,6 +285,11 @@ def safe_scale(
     return max(floor, SCALE_MARGIN * lowest)
 
 
+def _within(x: np.ndarray, bound: float) -> bool:
+    """Whether every |x_j| <= bound."""
+    return np.count_nonzero(np.abs(x) <= bound) == x.size
+
+
 def joint_pd(
     q: np.ndarray,
     qd: np.ndarray,
@@ -356,7 +361,8 @@ class JointMove(Controller):
         self.settled = False
         self.settle_time = math.nan  # s after T
         self._integral = np.zeros(6)  # N m: the integral term's torque
-        self._error_prev = np.zeros(6)
+        self._integral_low = -self._limits.integral_max
+        self._sign_prev = np.zeros(6)  # of the error at the previous integration step
         self._t_prev = 0.0
         self._in_tol = 0
         self._peak = np.zeros(6)
@@ -425,21 +431,21 @@ class JointMove(Controller):
         if self._traj is None and (refusal := self._start(q.copy(), qd)) is not None:
             return refusal
         q_d, qd_d, qdd_d = self._traj(t)
-        ff = inertia(q) @ qdd_d if self.feedforward == "inertia" else qdd_d
-        tau = joint_pd(q, qd, q_d, qd_d, self.kp, self.kd) + ff  # eq. (11)
+        T = self._traj.duration
+        moving = t < T  # after T the desired velocity and acceleration are exactly zero
+        tau = joint_pd(q, qd, q_d, qd_d, self.kp, self.kd)  # eq. (11)
+        if moving:
+            tau += inertia(q) @ qdd_d if self.feedforward == "inertia" else qdd_d
         error = q_d - q
         np.maximum(self._peak, np.abs(error), out=self._peak)
         self._error = self.q_final - q
-        T = self._traj.duration
-        if self.law == "compensated":
+        if moving and self.law == "compensated":
             tau -= friction(qd_d)
         done = False
-        if t >= T:
+        if not moving:
             if self.law == "compensated":
                 tau += self._integrate(error, t - max(self._t_prev, T))
-            at_rest = np.all(np.abs(self._error) <= self.tolerance) and np.all(
-                np.abs(qd) <= SETTLE_SPEED
-            )
+            at_rest = _within(self._error, self.tolerance) and _within(qd, SETTLE_SPEED)
             self._in_tol = self._in_tol + 1 if at_rest else 0
             if self._in_tol >= SETTLE_CYCLES:
                 self.settled = True
@@ -450,11 +456,12 @@ class JointMove(Controller):
 
     def _integrate(self, error: np.ndarray, dt: float) -> np.ndarray:
         """The integral term's torque after a step of `dt` s, with the anti-windup measures."""
-        self._integral[np.sign(error) != np.sign(self._error_prev)] = 0.0
-        self._error_prev = error
+        sign = np.sign(error)
+        np.copyto(self._integral, 0.0, where=sign != self._sign_prev)
+        self._sign_prev = sign
         self._integral += self.ki * error * dt
-        lim = self._limits.integral_max
-        np.clip(self._integral, -lim, lim, out=self._integral)
+        np.maximum(self._integral, self._integral_low, out=self._integral)
+        np.minimum(self._integral, self._limits.integral_max, out=self._integral)
         return self._integral
 
     def summary(self) -> dict[str, Any]:
