@@ -128,16 +128,22 @@ def _readonly(arr: np.ndarray) -> np.ndarray:
     return arr
 
 
+def read_toml(path: Path, kind: str, error: type[ValueError] = ValueError) -> dict[str, Any]:
+    """Parse a TOML file of the given kind ("gains file", ...), raising `error` with a message
+    that names the file for a missing file or bad TOML."""
+    try:
+        with path.open("rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise error(f"{kind} not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: not valid TOML: {exc}") from None
+
+
 def load_constants(path: Path | None = None) -> ArmConstants:
     """Read and validate a calibration file (None: the default simulated arm's)."""
     path = DEFAULT_PATH if path is None else Path(path)
-    try:
-        with path.open("rb") as f:
-            doc = tomllib.load(f)
-    except FileNotFoundError:
-        raise CalibrationFileError(f"calibration file not found: {path}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CalibrationFileError(f"{path}: not valid TOML: {exc}") from None
+    doc = read_toml(path, "calibration file", CalibrationFileError)
     counts_per_rev = _array(doc, path, "encoder", "counts_per_rev", positive=True)
     amps_per_volt = _array(doc, path, "amplifier", "amps_per_volt", positive=True)
     torque_constant = _array(doc, path, "amplifier", "torque_constant", positive=True)

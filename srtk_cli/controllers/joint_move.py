@@ -64,14 +64,13 @@ from __future__ import annotations
 import functools
 import math
 import numbers
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from srtk_cli.calibration import ArmConstants, load_constants
+from srtk_cli.calibration import ArmConstants, load_constants, read_toml
 from srtk_cli.controllers.base import Controller
 from srtk_cli.controllers.hold import KD_DEFAULT, KP_DEFAULT
 from srtk_cli.puma560 import GEAR, QLIM, TC_NEG, TC_POS, friction, gravity, inertia
@@ -158,13 +157,7 @@ def gains_from_params(value: object) -> Gains | None:
 def load_gains(path: str | Path) -> Gains:
     """Read a TOML gains file: keys kp (N m/rad), kd (N m s/rad), ki (N m/(rad s)), 6 each."""
     path = Path(path)
-    try:
-        with path.open("rb") as f:
-            doc = tomllib.load(f)
-    except FileNotFoundError:
-        raise ValueError(f"gains file not found: {path}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    doc = read_toml(path, "gains file")
     unknown = sorted(set(doc) - {"kp", "kd", "ki"})
     if unknown:
         raise ValueError(f"{path}: unknown key(s) {', '.join(unknown)} (expected kp, kd, ki)")
