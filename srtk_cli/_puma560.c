@@ -183,6 +183,9 @@ static inline double from_bits(uint64_t b)
  */
 VECTOR_CLONES static void sincos_n(const double *restrict x, double *restrict s, double *restrict c, int n)
 {
+    int big = 0;  /* any angle beyond SINCOS_MAX (or NaN): one vectorised reduction */
+    for (int k = 0; k < n; k++)
+        big |= !(fabs(x[k]) <= SINCOS_MAX);
     for (int k = 0; k < n; k++) {
         const double shift = 0x1.8p52;  /* adding it rounds to an integer, kept in the low bits */
         double t = x[k] * 6.36619772367581382433e-01 + shift;
@@ -204,11 +207,12 @@ VECTOR_CLONES static void sincos_n(const double *restrict x, double *restrict s,
         s[k] = from_bits(((bs & ~swap) | (bc & swap)) ^ ((quadrant & 2) << 62));
         c[k] = from_bits(((bc & ~swap) | (bs & swap)) ^ (((quadrant + 1) & 2) << 62));
     }
-    for (int k = 0; k < n; k++)
-        if (!(fabs(x[k]) <= SINCOS_MAX)) {
-            s[k] = sin(x[k]);
-            c[k] = cos(x[k]);
-        }
+    if (big)  /* rare: a second, scalar pass */
+        for (int k = 0; k < n; k++)
+            if (!(fabs(x[k]) <= SINCOS_MAX)) {
+                s[k] = sin(x[k]);
+                c[k] = cos(x[k]);
+            }
 }
 
 /* ---------------------------------------------------------------- kinematics */
@@ -926,34 +930,107 @@ static void release(Py_buffer *v, int n)
 #define BLOCK 64  /* states per block of precomputed cosines and sines */
 
 /*
+ * Four doubles a vector, where the compiler offers portable vector shuffles: the transposes
+ * below then move 4 x 4 tiles with vector loads, shuffles and stores (TILE = 4); otherwise
+ * their scalar remainder loops do everything (TILE = 0).
+ */
+#if defined(__has_builtin)
+#if __has_builtin(__builtin_shufflevector)
+#define TILE 4
+typedef double tile_row __attribute__((vector_size(4 * sizeof(double))));
+typedef uint64_t tile_bits __attribute__((vector_size(4 * sizeof(double))));
+#endif
+#endif
+#ifndef TILE
+#define TILE 0
+#endif
+
+/* dst[l ne + k] = y[k LANES + l] for the entries e <= k < ne of the lanes l < m, one by one. */
+static inline void copy_from_lanes(const double *restrict y, int e, int ne, int m,
+                                   double *restrict dst)
+{
+    for (int l = 0; l < m; l++)
+        for (int k = e; k < ne; k++)
+            dst[l * ne + k] = y[k * LANES + l];
+}
+
+/*
+ * dst[l ne + k] = y[k LANES + l] for the ne entries k of the LANES lanes l of a whole group, from
+ * structure of arrays back to one state after another. Returns whether they are all finite
+ * (as all_finite).
+ */
+VECTOR_CLONES static int from_lanes(const double *restrict y, int ne, double *restrict dst)
+{
+    const uint64_t exponent = 0x7ffULL << 52, one = 1ULL << 52;
+    uint64_t bad = 0;
+    int e = 0;
+#if TILE
+    tile_bits bad4 = {0, 0, 0, 0};
+    for (; e + TILE <= ne; e += TILE)
+        for (int l0 = 0; l0 < LANES; l0 += TILE) {
+            tile_row a, b, c, d;
+            memcpy(&a, y + e * LANES + l0, sizeof a);
+            memcpy(&b, y + (e + 1) * LANES + l0, sizeof b);
+            memcpy(&c, y + (e + 2) * LANES + l0, sizeof c);
+            memcpy(&d, y + (e + 3) * LANES + l0, sizeof d);
+            bad4 |= (((tile_bits)a & exponent) + one) | (((tile_bits)b & exponent) + one)
+                    | (((tile_bits)c & exponent) + one) | (((tile_bits)d & exponent) + one);
+            tile_row ab0 = __builtin_shufflevector(a, b, 0, 4, 2, 6);
+            tile_row ab1 = __builtin_shufflevector(a, b, 1, 5, 3, 7);
+            tile_row cd0 = __builtin_shufflevector(c, d, 0, 4, 2, 6);
+            tile_row cd1 = __builtin_shufflevector(c, d, 1, 5, 3, 7);
+            const tile_row col[TILE] = {__builtin_shufflevector(ab0, cd0, 0, 1, 4, 5),
+                                        __builtin_shufflevector(ab1, cd1, 0, 1, 4, 5),
+                                        __builtin_shufflevector(ab0, cd0, 2, 3, 6, 7),
+                                        __builtin_shufflevector(ab1, cd1, 2, 3, 6, 7)};
+            for (int l = 0; l < TILE; l++)
+                memcpy(dst + (l0 + l) * ne + e, &col[l], sizeof col[0]);
+        }
+    bad = bad4[0] | bad4[1] | bad4[2] | bad4[3];
+#endif
+    for (int k = e * LANES; k < ne * LANES; k++)  /* the entries left over */
+        bad |= (bits(y[k]) & exponent) + one;
+    copy_from_lanes(y, e, ne, LANES, dst);
+    return !(bad >> 63);
+}
+
+/* x[k LANES + l] = src[l NJ + k] for the NJ entries k of the lanes l < m. */
+static inline void to_lanes(const double *restrict src, int m, double *restrict x)
+{
+    for (int l = 0; l < m; l++)
+        for (int k = 0; k < NJ; k++)
+            x[k * LANES + l] = src[l * NJ + k];
+}
+
+/*
  * Spec's lane kernel over the n states of the inputs v, LANES at a time: the cosines and sines
  * of each group's angles in one vectorised pass, they and the other inputs transposed into
- * structure-of-arrays form, and the kernel's output transposed back.
+ * structure-of-arrays form, and the kernel's output transposed back, checked as it is copied
+ * (a partial group's lanes beyond its states are not the output's). Returns whether all
+ * outputs are finite.
  */
-static void each_group(const Spec *s, const Py_buffer *v, Py_ssize_t n, double *out)
+static int each_group(const Spec *s, const Py_buffer *v, Py_ssize_t n, double *out)
 {
     double x[2 * NJ * LANES], c[NJ * LANES], sn[NJ * LANES], tc[NJ * LANES], ts[NJ * LANES];
     double y[NJ * NJ * LANES];
+    int finite = 1;
     for (Py_ssize_t i0 = 0; i0 < n; i0 += LANES) {
         const int m = n - i0 < LANES ? (int)(n - i0) : LANES;
         sincos_n((const double *)v[0].buf + i0 * NJ, ts, tc, NJ * m);
-        for (int l = 0; l < m; l++)
-            for (int k = 0; k < NJ; k++) {
-                c[k * LANES + l] = tc[l * NJ + k];
-                sn[k * LANES + l] = ts[l * NJ + k];
-            }
-        for (int j = 1; j < s->nin; j++) {
-            const double *src = (const double *)v[j].buf + i0 * NJ;
-            for (int l = 0; l < m; l++)
-                for (int k = 0; k < NJ; k++)
-                    x[(NJ * (j - 1) + k) * LANES + l] = src[l * NJ + k];
-        }
+        to_lanes(tc, m, c);
+        to_lanes(ts, m, sn);
+        for (int j = 1; j < s->nin; j++)
+            to_lanes((const double *)v[j].buf + i0 * NJ, m, x + NJ * (j - 1) * LANES);
         s->lanes(x, c, sn, y, m);
         double *dst = out + i0 * s->out_size;
-        for (int l = 0; l < m; l++)
-            for (Py_ssize_t e = 0; e < s->out_size; e++)
-                dst[l * s->out_size + e] = y[e * LANES + l];
+        if (m == LANES) {
+            finite &= from_lanes(y, (int)s->out_size, dst);
+        } else {
+            copy_from_lanes(y, 0, (int)s->out_size, m, dst);
+            finite &= all_finite(dst, m * s->out_size);
+        }
     }
+    return finite;
 }
 
 /* Spec's kernel over the n states of the inputs v, one state a call. */
@@ -1018,11 +1095,12 @@ static PyObject *run(const Spec *s, PyObject *const *args, Py_ssize_t nargs)
         }
     }
     double *out = (double *)v[s->nin].buf;
+    int finite = 1;
     if (s->lanes)
-        each_group(s, v, n, out);
-    else
-        err = each_state(s, v, n, out);
-    if (err == NULL && s->finite_out && !all_finite(out, n * s->out_size))
+        finite = each_group(s, v, n, out);
+    else if ((err = each_state(s, v, n, out)) == NULL && s->finite_out)
+        finite = all_finite(out, n * s->out_size);
+    if (err == NULL && s->finite_out && !finite)
         err = "the result overflowed (inputs too large in magnitude)";
     release(v, got);
     if (err != NULL) {
