@@ -65,13 +65,13 @@ from srtk_cli.calibration import (
     pot_estimate,
 )
 from srtk_cli.controllers.base import Controller
+from srtk_cli.controllers.hold import joint_pd
 from srtk_cli.controllers.joint_move import (
     DEFAULT_GAINS,
     Gains,
     JointMove,
     gains_from_params,
     is_positive_number,
-    joint_pd,
     move_limits,
     safe_scale,
 )

@@ -21,6 +21,18 @@ _ZERO6 = np.zeros(6)
 _ZERO6.flags.writeable = False
 
 
+def joint_pd(
+    q: np.ndarray,
+    qd: np.ndarray,
+    q_d: np.ndarray,
+    qd_d: np.ndarray,
+    kp: np.ndarray,
+    kd: np.ndarray,
+) -> np.ndarray:
+    """The feedback and gravity part of eq. (11): Kp (q_d - q) + Kd (qd_d - qd) + G(q)."""
+    return kp * (q_d - q) + kd * (qd_d - qd) + gravity(q)
+
+
 def _gains(value: np.ndarray | None, default: np.ndarray, name: str) -> np.ndarray:
     if value is None:
         return default.copy()
@@ -52,5 +64,5 @@ class Hold(Controller):
 
     def update(self, state: ArmState, t: float) -> ControlOutput:
         """PD towards q_hold with gravity feed-forward."""
-        tau = self.kp * (self.q_hold - state.q) - self.kd * state.qd + gravity(state.q)
+        tau = joint_pd(state.q, state.qd, self.q_hold, _ZERO6, self.kp, self.kd)
         return ControlOutput(tau, self.q_hold, _ZERO6, _ZERO6)

@@ -72,7 +72,7 @@ import numpy as np
 
 from srtk_cli.calibration import ArmConstants, load_constants, read_toml
 from srtk_cli.controllers.base import Controller
-from srtk_cli.controllers.hold import KD_DEFAULT, KP_DEFAULT
+from srtk_cli.controllers.hold import KD_DEFAULT, KP_DEFAULT, joint_pd
 from srtk_cli.puma560 import GEAR, QLIM, TC_NEG, TC_POS, friction, gravity, inertia
 from srtk_cli.trajectories import Quintic
 from srtk_cli.types import ArmState, ControlOutput
@@ -281,18 +281,6 @@ def safe_scale(
 def _within(x: np.ndarray, bound: float) -> bool:
     """Whether every |x_j| <= bound."""
     return np.count_nonzero(np.abs(x) <= bound) == x.size
-
-
-def joint_pd(
-    q: np.ndarray,
-    qd: np.ndarray,
-    q_d: np.ndarray,
-    qd_d: np.ndarray,
-    kp: np.ndarray,
-    kd: np.ndarray,
-) -> np.ndarray:
-    """The feedback and gravity part of eq. (11): Kp (q_d - q) + Kd (qd_d - qd) + G(q)."""
-    return kp * (q_d - q) + kd * (qd_d - qd) + gravity(q)
 
 
 class JointMove(Controller):
