@@ -22,7 +22,7 @@ import numpy as np
 
 from srtk_cli.calibration import ArmConstants, amplifier_torque
 from srtk_cli.puma560 import GEAR, QLIM
-from srtk_cli.types import ArmState, ControlOutput
+from srtk_cli.types import ZERO6, ArmState, ControlOutput
 
 
 class Fault(IntFlag):
@@ -63,8 +63,6 @@ SEVERITY: dict[Reaction, str] = {
     Reaction.HOLD: "fault",
     Reaction.POWER_OFF: "fault",
 }
-_ZERO6 = np.zeros(6)
-_ZERO6.flags.writeable = False
 
 
 _MASKS = {r: sum(int(f) for f, rf in REACTIONS.items() if rf is r) for r in Reaction}
@@ -170,16 +168,16 @@ class Safety:
         np.fmax(x_e, 0.0, x_e)  # NaN -> 0
         if np.count_nonzero(np.less_equal(x, self._half_width, self._x_ok)) == 24:
             if not state.signals.power:  # the fast path: finite, nothing near any limit
-                return _ZERO6, _ZERO6, 0
+                return ZERO6, ZERO6, 0
             return tau_cmd, tau_cmd * self.c.volts_per_nm, 0
         values = np.concatenate((q, qd, tau_cmd))
         if not np.isfinite(values).all():
             j = int(np.flatnonzero(~np.isfinite(values))[0]) % 6
             msg = f"joint {j + 1}: not finite: q={q[j]}, qd={qd[j]}, tau={tau_cmd[j]}"
             self.report(Fault.NOT_FINITE, j, msg)
-            return _ZERO6, _ZERO6, int(Fault.NOT_FINITE)
+            return ZERO6, ZERO6, int(Fault.NOT_FINITE)
         if not state.signals.power:
-            return _ZERO6, _ZERO6, 0
+            return ZERO6, ZERO6, 0
         c = self.c
         sb = self._suspect  # the exact test of the fast path's condition
         np.greater(np.abs(tau_cmd), self.tau_linear, out=sb[0:6])
@@ -214,5 +212,5 @@ class Safety:
             "following error (deg)",
         )
         if faults & POWER_OFF_FLAGS:
-            return _ZERO6, _ZERO6, faults
+            return ZERO6, ZERO6, faults
         return amplifier_torque(volts, c), volts, faults

@@ -14,8 +14,10 @@ import numpy as np
 
 NAN3 = np.full(3, np.nan)
 NAN6 = np.full(6, np.nan)
+ZERO6 = np.zeros(6)
 NAN3.flags.writeable = False
 NAN6.flags.writeable = False
+ZERO6.flags.writeable = False
 
 
 @dataclass(slots=True)

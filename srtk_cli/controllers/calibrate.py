@@ -76,12 +76,10 @@ from srtk_cli.controllers.joint_move import (
     safe_scale,
 )
 from srtk_cli.puma560 import QLIM, QR
-from srtk_cli.types import ArmState, ControlOutput
+from srtk_cli.types import ZERO6, ArmState, ControlOutput
 
 RAMP_TIME = 0.1  # s: the search target's speed ramps up and down over this
 AMBIGUITY_SIGMAS = 4.0  # noise sigmas of the averaged estimate kept away from half an interval
-_ZERO6 = np.zeros(6)
-_ZERO6.flags.writeable = False
 
 
 class Calibrate(Controller):
@@ -201,7 +199,7 @@ class Calibrate(Controller):
                 self.phase = "done"
             return out
         # finished or refused, should the loop call again: hold where the arm is
-        return ControlOutput(joint_pd(q, state.qd, q, _ZERO6, self.kp, self.kd), q, done=True)
+        return ControlOutput(joint_pd(q, state.qd, q, ZERO6, self.kp, self.kd), q, done=True)
 
     def _average(self, state: ArmState) -> ControlOutput:
         """Hold still where the arm is while the potentiometer readings accumulate."""
@@ -211,7 +209,7 @@ class Calibrate(Controller):
         self._n += 1
         moved = (sig.encoder - self._counter0) / self._c.counts_per_rad  # rad since cycle 1
         q_hold = state.q - moved
-        out = ControlOutput(joint_pd(state.q, state.qd, q_hold, _ZERO6, self.kp, self.kd), q_hold)
+        out = ControlOutput(joint_pd(state.q, state.qd, q_hold, ZERO6, self.kp, self.kd), q_hold)
         if self._n == self._c.pot_average_samples:
             self._begin_search()
             if self.refused:
@@ -272,7 +270,7 @@ class Calibrate(Controller):
         self._speed += change
         self._target += self._speed * dt
         tau = joint_pd(q, state.qd, self._target, self._speed, self.kp, self.kd)
-        out = ControlOutput(tau, self._target.copy(), self._speed.copy(), _ZERO6)
+        out = ControlOutput(tau, self._target.copy(), self._speed.copy(), ZERO6)
         if not np.count_nonzero(self._moving) and not np.count_nonzero(self._speed):
             if self.refused:
                 self.phase = "refused"

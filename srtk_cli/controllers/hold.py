@@ -10,15 +10,13 @@ import numpy as np
 
 from srtk_cli.controllers.base import Controller
 from srtk_cli.puma560 import gravity
-from srtk_cli.types import ArmState, ControlOutput
+from srtk_cli.types import ZERO6, ArmState, ControlOutput
 
 # Default gains: about a 30 rad/s (5 Hz) closed loop, damping ratio ~0.8, on the simulated
 # arm's inertia near READY (armature included). Stable at 1 kHz with the estimator's 100 Hz
 # velocity filter and one cycle of delay.
 KP_DEFAULT = np.array([3000.0, 4000.0, 1000.0, 180.0, 160.0, 180.0])  # N m/rad
 KD_DEFAULT = np.array([160.0, 210.0, 50.0, 10.0, 9.0, 10.0])  # N m s/rad
-_ZERO6 = np.zeros(6)
-_ZERO6.flags.writeable = False
 
 
 def joint_pd(
@@ -64,5 +62,5 @@ class Hold(Controller):
 
     def update(self, state: ArmState, t: float) -> ControlOutput:
         """PD towards q_hold with gravity feed-forward."""
-        tau = joint_pd(state.q, state.qd, self.q_hold, _ZERO6, self.kp, self.kd)
-        return ControlOutput(tau, self.q_hold, _ZERO6, _ZERO6)
+        tau = joint_pd(state.q, state.qd, self.q_hold, ZERO6, self.kp, self.kd)
+        return ControlOutput(tau, self.q_hold, ZERO6, ZERO6)

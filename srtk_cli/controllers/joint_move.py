@@ -75,7 +75,7 @@ from srtk_cli.controllers.base import Controller
 from srtk_cli.controllers.hold import KD_DEFAULT, KP_DEFAULT, joint_pd
 from srtk_cli.puma560 import GEAR, QLIM, TC_NEG, TC_POS, friction, gravity, inertia
 from srtk_cli.trajectories import Quintic
-from srtk_cli.types import ArmState, ControlOutput
+from srtk_cli.types import ZERO6, ArmState, ControlOutput
 
 KI_DEFAULT = 20.0 * KP_DEFAULT  # N m/(rad s)
 VELOCITY_FRACTION = 0.8  # of the safety's qd_max, for the quintic's peak velocity
@@ -91,8 +91,6 @@ SCALE_MARGIN = 1.25  # a default scale's margin over the move's minimum, when th
 LAWS = ("paper", "compensated")
 FEEDFORWARDS = ("paper", "inertia")
 _JOINTS = range(6)
-_ZERO6 = np.zeros(6)
-_ZERO6.flags.writeable = False
 
 
 def _numbers(value: object) -> np.ndarray | None:
@@ -402,8 +400,8 @@ class JointMove(Controller):
         except ValueError as exc:
             self.refused = str(exc)
             self._error = self.q_final - q
-            tau = joint_pd(q, qd, q, _ZERO6, self.kp, self.kd)
-            return ControlOutput(tau, q, _ZERO6, _ZERO6, done=True)
+            tau = joint_pd(q, qd, q, ZERO6, self.kp, self.kd)
+            return ControlOutput(tau, q, ZERO6, ZERO6, done=True)
         return None
 
     def update(self, state: ArmState, t: float) -> ControlOutput:
